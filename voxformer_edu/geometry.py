@@ -1,0 +1,245 @@
+"""Frames, back-projection (paper Eq. 1), voxelization and projection (paper §3.3, §3.4).
+
+Three frames appear everywhere, all in metres:
+
+- LiDAR (velodyne) frame: x forward, y left, z up. The SSC grid lives here.
+- rectified camera-0 frame: x right, y down, z forward. `Tr` maps LiDAR -> camera 0;
+  `poses.txt` gives camera-0 poses.
+- camera-2 frame (left colour camera): camera 0 shifted by t = K^-1 P2[:, 3]
+  (about 6 cm to the left for KITTI). `P2 = K [I | t]` projects camera-0 points.
+
+We project with the full `P2`, offset included. (The VoxFormer release uses only
+`P2[:3, :3]` with `Tr` and so places every reference point as if cam2 sat at cam0; we
+do not copy that.)
+
+Pixel coordinates (u, v) are column and row with pixel (i, j)'s centre at u = i, v = j.
+Functions that only multiply and index accept numpy arrays or torch tensors alike and
+return the same kind.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from voxformer_edu.kitti import GRID_SHAPE, VOX_ORIGIN, VOXEL_SIZE
+
+
+def _inv(T):
+    """Inverse of a (…, 4, 4) transform, numpy or torch."""
+    return torch.linalg.inv(T) if isinstance(T, torch.Tensor) else np.linalg.inv(T)
+
+
+def transform_points(T, points):
+    """Apply a rigid transform to points.
+
+    Args:
+        T: array/tensor of shape (4, 4) giving the transform from frame A to frame B.
+        points: array/tensor of shape (..., 3) giving points in frame A (metres).
+
+    Returns:
+        array/tensor of shape (..., 3): the points in frame B.
+    """
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def split_projection(P):
+    """Split a rectified projection matrix P = K [I | t] into K and t.
+
+    Args:
+        P: array of shape (3, 4) giving a KITTI projection matrix (pixels).
+
+    Returns:
+        K: (3, 3) intrinsics (fu, fv, cu, cv in pixels).
+        t: (3,) offset of this camera from camera 0, in camera-0 axes (metres): a camera-0
+           point X is at X + t in this camera's frame.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    K = P[:, :3].copy()
+    t = np.linalg.solve(K, P[:, 3])
+    return K, t
+
+
+def backproject_depth(depth, P):
+    """Eq. 1: lift every pixel with a depth to a 3D point in this camera's frame.
+
+    x = (u - c_u) z / f_u,  y = (v - c_v) z / f_v,  z = Z(u, v).
+
+    Args:
+        depth: array/tensor of shape (H, W) giving the depth Z along the optical axis
+            (metres); 0 or non-finite means "no depth".
+        P: array of shape (3, 4), the camera's projection matrix (only K is used here).
+
+    Returns:
+        points: (N, 3) camera-frame points (x right, y down, z forward; metres) of the N
+            valid pixels, in row-major pixel order.
+        valid: bool (H, W) marking those pixels.
+    """
+    K, _ = split_projection(P)
+    fu, fv, cu, cv = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    is_torch = isinstance(depth, torch.Tensor)
+    lib = torch if is_torch else np
+    H, W = depth.shape
+    if is_torch:
+        v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype), torch.arange(W, dtype=depth.dtype), indexing="ij")
+    else:
+        v, u = np.meshgrid(np.arange(H, dtype=depth.dtype), np.arange(W, dtype=depth.dtype), indexing="ij")
+    valid = lib.isfinite(depth) & (depth > 0)
+    z = depth[valid]
+    x = (u[valid] - cu) * z / fu
+    y = (v[valid] - cv) * z / fv
+    return lib.stack([x, y, z], -1), valid  # (N, 3)
+
+
+def depth_to_lidar(depth, P2, Tr):
+    """Pseudo point cloud: a camera-2 depth map to points in the LiDAR frame.
+
+    Args:
+        depth: (H, W) camera-2 depth in metres (0 = none).
+        P2: (3, 4) projection matrix of camera 2.
+        Tr: (4, 4) LiDAR -> camera-0 transform.
+
+    Returns:
+        (N, 3) points in the LiDAR frame (metres), same kind as `depth`.
+    """
+    points_cam2, _ = backproject_depth(depth, P2)
+    _, t = split_projection(P2)
+    velo_from_cam0 = np.linalg.inv(np.asarray(Tr, dtype=np.float64))
+    if isinstance(points_cam2, torch.Tensor):
+        t = torch.as_tensor(t, dtype=points_cam2.dtype)
+        velo_from_cam0 = torch.as_tensor(velo_from_cam0, dtype=points_cam2.dtype)
+    return transform_points(velo_from_cam0, points_cam2 - t)  # cam2 -> cam0 -> LiDAR
+
+
+def voxel_centers(shape=GRID_SHAPE, voxel_size=VOXEL_SIZE, origin=VOX_ORIGIN):
+    """Centres of every voxel of a grid in the LiDAR frame.
+
+    Args:
+        shape: (X, Y, Z) voxels; (128, 128, 16) with voxel_size 0.4 is the query grid.
+        voxel_size: edge length in metres.
+        origin: outer corner of voxel (0, 0, 0) in metres.
+
+    Returns:
+        float64 array (X, Y, Z, 3): centre of voxel (i, j, k) = origin + (idx + 0.5) * size.
+    """
+    axes = [origin[a] + (np.arange(n) + 0.5) * voxel_size for a, n in enumerate(shape)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1)  # (X, Y, Z, 3)
+
+
+def points_to_voxels(points, shape=GRID_SHAPE, voxel_size=VOXEL_SIZE, origin=VOX_ORIGIN):
+    """Voxel index of each point, and whether it falls inside the grid.
+
+    Args:
+        points: (N, 3) LiDAR-frame points in metres.
+
+    Returns:
+        idx: int64 (N, 3) voxel indices (meaningful where `inside`).
+        inside: bool (N,) true for points inside the volume.
+    """
+    if isinstance(points, torch.Tensor):
+        o = torch.tensor(origin, dtype=points.dtype, device=points.device)
+        n = torch.tensor(shape, device=points.device)
+        idx = torch.floor((points - o) / voxel_size).long()
+    else:
+        o, n = np.asarray(origin, dtype=points.dtype), np.asarray(shape)
+        idx = np.floor((points - o) / voxel_size).astype(np.int64)
+    inside = ((idx >= 0) & (idx < n)).all(-1)
+    return idx, inside
+
+
+def voxelize(points, shape=GRID_SHAPE, voxel_size=VOXEL_SIZE, origin=VOX_ORIGIN):
+    """M_in: mark every voxel that holds at least one point (paper §3.3).
+
+    Points outside the volume do not belong to the scene being completed and are not
+    counted; `points_to_voxels` tells which those are.
+
+    Args:
+        points: (N, 3) LiDAR-frame points in metres.
+
+    Returns:
+        bool (X, Y, Z) occupancy grid, same kind as `points`.
+    """
+    idx, inside = points_to_voxels(points, shape, voxel_size, origin)
+    idx = idx[inside]
+    if isinstance(points, torch.Tensor):
+        grid = torch.zeros(tuple(shape), dtype=torch.bool, device=points.device)
+    else:
+        grid = np.zeros(tuple(shape), dtype=bool)
+    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return grid
+
+
+def project_to_image(points, P2, Tr):
+    """Project LiDAR-frame points into camera 2 with the full P2.
+
+    Args:
+        points: (N, 3) LiDAR-frame points in metres (numpy or torch).
+        P2: (3, 4) projection matrix of camera 2.
+        Tr: (4, 4) LiDAR -> camera-0 transform.
+
+    Returns:
+        uv: (N, 2) pixel coordinates (u = column, v = row; pixel centres at integers).
+        depth: (N,) depth along camera 2's optical axis in metres (<= 0 behind the camera).
+    """
+    M = np.asarray(P2, dtype=np.float64) @ np.asarray(Tr, dtype=np.float64)  # (3, 4) LiDAR -> pixels
+    if isinstance(points, torch.Tensor):
+        M = torch.as_tensor(M, dtype=points.dtype, device=points.device)
+    homog = points @ M[:, :3].T + M[:, 3]  # (N, 3)
+    depth = homog[:, 2]
+    safe = depth + (depth == 0) * 1e-9  # keep the division finite; such points are no hits
+    uv = homog[:, :2] / safe[:, None]  # (N, 2)
+    return uv, depth
+
+
+def image_hits(uv, depth, image_hw):
+    """Which projected points land on the image: depth > 0 and inside its H x W pixels.
+
+    Args:
+        uv: (N, 2) pixel coordinates from `project_to_image`.
+        depth: (N,) camera depth in metres.
+        image_hw: (H, W) of the image in pixels.
+
+    Returns:
+        bool (N,).
+    """
+    H, W = image_hw
+    u, v = uv[:, 0], uv[:, 1]
+    return (depth > 0) & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
+
+
+def normalize_pixels(uv, image_hw):
+    """Pixel coordinates to [0, 1] image coordinates (x, y) for `grid_sample`-style ops.
+
+    With align_corners=False, 0 and 1 are the outer edges of the image, so pixel i's
+    centre (u = i) maps to (i + 0.5) / W.
+    """
+    H, W = image_hw
+    x = (uv[:, 0] + 0.5) / W
+    y = (uv[:, 1] + 0.5) / H
+    lib = torch if isinstance(uv, torch.Tensor) else np
+    return lib.stack([x, y], -1)  # (N, 2)
+
+
+def lidar_poses(poses, Tr):
+    """Camera-0 poses from poses.txt to LiDAR-frame poses: inv(Tr) · pose · Tr.
+
+    Args:
+        poses: (F, 4, 4) camera-0 poses in frame 0's camera-0 coordinates.
+        Tr: (4, 4) LiDAR -> camera-0 transform.
+
+    Returns:
+        (F, 4, 4): pose of the LiDAR at frame f in frame 0's LiDAR coordinates.
+    """
+    return _inv(Tr) @ poses @ Tr
+
+
+def relative_transform(poses, Tr, ref: int, tgt: int):
+    """Transform taking LiDAR-frame points of frame `ref` into the LiDAR frame of `tgt`.
+
+    inv(pose_tgt) · pose_ref with LiDAR-frame poses (see `lidar_poses`).
+
+    Returns:
+        (4, 4) transform.
+    """
+    L = lidar_poses(poses[[ref, tgt]], Tr)
+    return _inv(L[1]) @ L[0]

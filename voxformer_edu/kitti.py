@@ -1,0 +1,439 @@
+"""SemanticKITTI: classes, file formats, calibration and poses (paper §3.1, §4.1).
+
+Everything the benchmark fixes lives here: the voxel grid, the 20 classes with their
+colours, the map from raw label ids to train ids (and back), and readers and writers for
+the on-disk layout of the semantic scene completion (SSC) benchmark::
+
+    ROOT/sequences/00/calib.txt, poses.txt, image_2/000000.png, image_3/000000.png
+    ROOT/sequences/00/voxels/000000.bin .label .invalid .occluded   (every 5th frame)
+    ROOT/sequences/00/depth/000000.npy                              (external depth)
+    ROOT/sequences/00/predictions/000000.label                      (what we export)
+
+Readers check sizes and values and raise `KittiFormatError` naming the file and what is
+wrong; they never fail with a bare reshape error and never remap an unknown id silently.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+# ----------------------------------------------------------------------------------------
+# The grid (LiDAR/velodyne frame: x forward, y left, z up; metres)
+
+GRID_SHAPE = (256, 256, 32)  # (X, Y, Z) voxels, indexed [x, y, z], z fastest in memory
+VOXEL_SIZE = 0.2  # metres per voxel edge
+VOX_ORIGIN = (0.0, -25.6, -2.0)  # metres, the outer corner of voxel (0, 0, 0)
+N_VOXELS = GRID_SHAPE[0] * GRID_SHAPE[1] * GRID_SHAPE[2]  # 2,097,152
+IMAGE_CROP = (370, 1220)  # (rows, cols) kept from the top-left of every image
+LABELLED_EVERY = 5  # the SSC ground truth exists for every 5th frame
+IGNORE = 255  # train id of voxels that no metric or loss looks at
+
+# ----------------------------------------------------------------------------------------
+# Classes
+
+CLASS_NAMES = (
+    "empty", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person",
+    "bicyclist", "motorcyclist", "road", "parking", "sidewalk", "other-ground",
+    "building", "fence", "vegetation", "trunk", "terrain", "pole", "traffic-sign",
+)
+N_CLASSES = len(CLASS_NAMES)  # 20: empty + 19 semantic classes
+
+# RGB, uint8, one row per train id (row 0, empty, is never drawn).
+CLASS_COLORS = np.array(
+    [
+        (255, 255, 255), (100, 150, 245), (100, 230, 245), (30, 60, 150), (80, 30, 180),
+        (0, 0, 255), (255, 30, 30), (255, 40, 200), (150, 30, 90), (255, 0, 255),
+        (255, 150, 255), (75, 0, 75), (175, 0, 75), (255, 200, 0), (255, 120, 50),
+        (0, 175, 0), (135, 60, 0), (150, 240, 80), (255, 240, 150), (255, 0, 0),
+    ],
+    dtype=np.uint8,
+)
+
+# raw SemanticKITTI id -> train id. Raw 1 (outlier), 52 (other-structure) and 99
+# (other-object) have no SSC class: they map to IGNORE.
+LEARNING_MAP = {
+    0: 0, 1: IGNORE, 10: 1, 11: 2, 13: 5, 15: 3, 16: 5, 18: 4, 20: 5, 30: 6, 31: 7,
+    32: 8, 40: 9, 44: 10, 48: 11, 49: 12, 50: 13, 51: 14, 52: IGNORE, 60: 9, 70: 15,
+    71: 16, 72: 17, 80: 18, 81: 19, 99: IGNORE, 252: 1, 253: 7, 254: 6, 255: 8,
+    256: 5, 257: 5, 258: 4, 259: 5,
+}
+# train id -> raw id, used to export predictions in the benchmark's raw ids.
+LEARNING_MAP_INV = {
+    0: 0, 1: 10, 2: 11, 3: 15, 4: 18, 5: 20, 6: 30, 7: 31, 8: 32, 9: 40, 10: 44,
+    11: 48, 12: 49, 13: 50, 14: 51, 15: 70, 16: 71, 17: 72, 18: 80, 19: 81,
+}
+
+
+class KittiFormatError(ValueError):
+    """A file does not follow the SemanticKITTI layout; the message names file and fault."""
+
+
+def _lookup_table(mapping: dict[int, int], size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Dense lookup table for `mapping` and a boolean mask of the keys it defines."""
+    table = np.zeros(size, dtype=np.uint8)
+    known = np.zeros(size, dtype=bool)
+    for key, value in mapping.items():
+        table[key] = value
+        known[key] = True
+    return table, known
+
+
+_RAW_TO_TRAIN, _RAW_KNOWN = _lookup_table(LEARNING_MAP, 1 << 16)
+_TRAIN_TO_RAW = np.array([LEARNING_MAP_INV[t] for t in range(N_CLASSES)], dtype=np.uint16)
+
+
+def raw_to_train(raw: np.ndarray, source: str = "labels") -> np.ndarray:
+    """Map raw SemanticKITTI ids to train ids with `LEARNING_MAP`.
+
+    Args:
+        raw: integer array of any shape giving raw ids (0..65535).
+        source: name used in the error message (usually the file the ids came from).
+
+    Returns:
+        uint8 array of the same shape: train ids 0..19, or 255 for raw 1, 52 and 99.
+
+    Raises:
+        KittiFormatError: some ids are not in `LEARNING_MAP`; the message lists them.
+    """
+    raw = np.asarray(raw)
+    if raw.size and (raw.min() < 0 or raw.max() > 0xFFFF):
+        raise KittiFormatError(f"{source}: raw ids must lie in 0..65535")
+    raw = raw.astype(np.int64)
+    unknown = ~_RAW_KNOWN[raw]
+    if unknown.any():
+        ids = np.unique(raw[unknown])
+        raise KittiFormatError(
+            f"{source}: {int(unknown.sum())} voxels carry raw ids that SemanticKITTI does not "
+            f"define: {ids[:10].tolist()}"
+        )
+    return _RAW_TO_TRAIN[raw]
+
+
+def train_to_raw(train: np.ndarray, source: str = "prediction") -> np.ndarray:
+    """Map train ids 0..19 to raw ids with `LEARNING_MAP_INV` (for exporting predictions).
+
+    Raises:
+        KittiFormatError: an id outside 0..19 (255 included: a prediction has no ignore).
+    """
+    train = np.asarray(train)
+    if train.size and (train.min() < 0 or train.max() >= N_CLASSES):
+        bad = np.unique(train[(train < 0) | (train >= N_CLASSES)])
+        raise KittiFormatError(f"{source}: train ids must lie in 0..19, found {bad[:10].tolist()}")
+    return _TRAIN_TO_RAW[train.astype(np.int64)]
+
+
+def completion_target(raw: np.ndarray, invalid: np.ndarray | None = None, source: str = "labels") -> np.ndarray:
+    """The SSC target: train ids with the benchmark's completion remap.
+
+    Raw 0 stays 0 (empty); every other raw id that maps to train id 0 becomes 255 (it is
+    a labelled thing with no SSC class, not empty space); voxels flagged invalid (never
+    seen by the sensor along the sequence) become 255.
+
+    Args:
+        raw: uint16 array (X, Y, Z) giving raw ids.
+        invalid: optional bool array of the same shape from the `.invalid` file.
+
+    Returns:
+        uint8 array (X, Y, Z) with values in 0..19 or 255.
+    """
+    target = raw_to_train(raw, source)
+    target[(target == 0) & (np.asarray(raw) != 0)] = IGNORE
+    if invalid is not None:
+        if invalid.shape != target.shape:
+            raise KittiFormatError(f"{source}: invalid mask has shape {invalid.shape}, labels {target.shape}")
+        target[invalid.astype(bool)] = IGNORE
+    return target
+
+
+# ----------------------------------------------------------------------------------------
+# Voxel files
+
+
+def _check_size(path: Path, data: np.ndarray, expected: int, what: str) -> None:
+    if data.size != expected:
+        raise KittiFormatError(
+            f"{path}: expected {expected} {what} ({expected * data.itemsize} bytes) for a "
+            f"{GRID_SHAPE[0]}x{GRID_SHAPE[1]}x{GRID_SHAPE[2]} grid, found {data.size} "
+            f"({data.size * data.itemsize} bytes); the file is truncated or not an SSC voxel file"
+        )
+
+
+def _atomic_write(path: Path, payload: bytes) -> None:
+    """Write bytes to a temporary file beside `path`, then rename it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(payload)
+    os.replace(tmp, path)
+
+
+def read_bin(path: str | os.PathLike) -> np.ndarray:
+    """Read a packed-bit voxel file (`.bin`, `.invalid` or `.occluded`).
+
+    The file holds 256*256*32 bits packed MSB-first into 262,144 bytes: voxel k is
+    `(byte[k // 8] >> (7 - k % 8)) & 1`, with k = x*256*32 + y*32 + z.
+
+    Returns:
+        bool array of shape (256, 256, 32), indexed [x, y, z].
+    """
+    path = Path(path)
+    packed = np.fromfile(path, dtype=np.uint8)
+    _check_size(path, packed, N_VOXELS // 8, "packed bytes")
+    return np.unpackbits(packed).astype(bool).reshape(GRID_SHAPE)  # (X, Y, Z)
+
+
+def write_bin(path: str | os.PathLike, grid: np.ndarray) -> None:
+    """Write a bool (or 0/1) array of shape (256, 256, 32) as a packed-bit voxel file."""
+    grid = np.asarray(grid)
+    if grid.shape != GRID_SHAPE:
+        raise ValueError(f"write_bin({path}): grid has shape {grid.shape}, expected {GRID_SHAPE}")
+    if not np.isin(grid, (0, 1)).all():
+        raise ValueError(f"write_bin({path}): grid must hold only 0/1 or booleans")
+    _atomic_write(Path(path), np.packbits(grid.astype(np.uint8).reshape(-1)).tobytes())
+
+
+def read_label(path: str | os.PathLike) -> np.ndarray:
+    """Read a `.label` file: 2,097,152 little-endian uint16 raw ids.
+
+    Returns:
+        uint16 array of shape (256, 256, 32) giving raw SemanticKITTI ids (not train ids;
+        see `completion_target`).
+    """
+    path = Path(path)
+    labels = np.fromfile(path, dtype="<u2")
+    if path.stat().st_size % 2:
+        raise KittiFormatError(f"{path}: odd number of bytes, a .label file holds uint16 values")
+    _check_size(path, labels, N_VOXELS, "uint16 labels")
+    return labels.astype(np.uint16).reshape(GRID_SHAPE)  # (X, Y, Z)
+
+
+def write_label(path: str | os.PathLike, raw: np.ndarray) -> None:
+    """Write raw ids, uint16 array (256, 256, 32), as a `.label` file.
+
+    Raises:
+        ValueError: wrong shape, or ids that SemanticKITTI does not define (a train-id
+        array passed by mistake usually shows up here).
+    """
+    raw = np.asarray(raw)
+    if raw.shape != GRID_SHAPE:
+        raise ValueError(f"write_label({path}): labels have shape {raw.shape}, expected {GRID_SHAPE}")
+    raw_to_train(raw, f"write_label({path})")
+    _atomic_write(Path(path), raw.astype("<u2").reshape(-1).tobytes())
+
+
+# ----------------------------------------------------------------------------------------
+# Calibration, poses, images, depth
+
+CALIB_KEYS = ("P0", "P1", "P2", "P3", "Tr")
+
+
+def read_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a KITTI odometry `calib.txt`.
+
+    Returns:
+        dict with "P0".."P3": float64 (3, 4) rectified projection matrices (pixels), and
+        "Tr": float64 (4, 4) velodyne -> rectified camera-0 transform (metres).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise KittiFormatError(f"{path}: calibration file not found")
+    found: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        key, sep, rest = line.partition(":")
+        if not sep:
+            raise KittiFormatError(f"{path}:{lineno}: expected 'KEY: 12 numbers', got {line[:40]!r}")
+        key = key.strip()
+        try:
+            values = np.array([float(v) for v in rest.split()], dtype=np.float64)
+        except ValueError:
+            raise KittiFormatError(f"{path}:{lineno}: {key} holds a value that is not a number") from None
+        if key not in CALIB_KEYS:
+            continue
+        if values.size != 12:
+            raise KittiFormatError(f"{path}:{lineno}: {key} has {values.size} values, expected 12 (a 3x4 matrix)")
+        if not np.isfinite(values).all():
+            raise KittiFormatError(f"{path}:{lineno}: {key} holds non-finite values")
+        found[key] = values.reshape(3, 4)  # row-major 3x4
+    missing = [k for k in CALIB_KEYS if k not in found]
+    if missing:
+        raise KittiFormatError(f"{path}: missing calibration lines {missing}")
+    tr = np.eye(4)
+    tr[:3] = found["Tr"]
+    found["Tr"] = tr
+    return found
+
+
+def write_calib(path: str | os.PathLike, calib: dict[str, np.ndarray]) -> None:
+    """Write `calib` (as returned by `read_calib`) in KITTI's text format."""
+    lines = []
+    for key in CALIB_KEYS:
+        mat = np.asarray(calib[key], dtype=np.float64)[:3, :4]
+        lines.append(f"{key}: " + " ".join(f"{v:.12e}" for v in mat.reshape(-1)))
+    _atomic_write(Path(path), ("\n".join(lines) + "\n").encode())
+
+
+def read_poses(path: str | os.PathLike) -> np.ndarray:
+    """Read `poses.txt`: one row-major 3x4 pose per line.
+
+    Returns:
+        float64 (F, 4, 4): pose of camera 0 at frame f in camera-0 coordinates of frame 0.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise KittiFormatError(f"{path}: poses file not found")
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(v) for v in line.split()]
+        except ValueError:
+            raise KittiFormatError(f"{path}:{lineno}: a value is not a number") from None
+        if len(values) != 12:
+            raise KittiFormatError(f"{path}:{lineno}: {len(values)} values, expected 12 (a 3x4 pose)")
+        rows.append(values)
+    if not rows:
+        raise KittiFormatError(f"{path}: no poses")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = np.array(rows).reshape(-1, 3, 4)  # (F, 3, 4)
+    if not np.isfinite(poses).all():
+        raise KittiFormatError(f"{path}: poses hold non-finite values")
+    return poses
+
+
+def write_poses(path: str | os.PathLike, poses: np.ndarray) -> None:
+    """Write float (F, 4, 4) or (F, 3, 4) camera-0 poses in KITTI's text format."""
+    poses = np.asarray(poses, dtype=np.float64)[:, :3, :4]
+    lines = [" ".join(f"{v:.12e}" for v in p.reshape(-1)) for p in poses]
+    _atomic_write(Path(path), ("\n".join(lines) + "\n").encode())
+
+
+def read_image(path: str | os.PathLike, crop: bool = True) -> np.ndarray:
+    """Read a KITTI PNG as RGB.
+
+    Args:
+        crop: keep only the top-left 370 x 1220 (rows x cols), as the paper does; the
+            crop keeps the intrinsics unchanged.
+
+    Returns:
+        uint8 array (H, W, 3), RGB.
+    """
+    import cv2
+
+    path = Path(path)
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise KittiFormatError(f"{path}: missing or not a readable image")
+    if crop:
+        h, w = IMAGE_CROP
+        if bgr.shape[0] < h or bgr.shape[1] < w:
+            raise KittiFormatError(f"{path}: image is {bgr.shape[0]}x{bgr.shape[1]}, smaller than the {h}x{w} crop")
+        bgr = bgr[:h, :w]
+    return np.ascontiguousarray(bgr[..., ::-1])  # BGR -> RGB
+
+
+def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
+    """Write a uint8 (H, W, 3) RGB image as PNG."""
+    import cv2
+
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"write_image({path}): expected uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise ValueError(f"write_image({path}): PNG encoding failed")
+    _atomic_write(Path(path), buf.tobytes())
+
+
+def read_depth(path: str | os.PathLike, crop: bool = True) -> np.ndarray:
+    """Read an external depth map: one float32 `.npy` per frame, (H, W), metres.
+
+    Pixels without a depth hold 0 (or a non-finite value, which is turned into 0).
+
+    Returns:
+        float32 (H, W); cropped to 370 x 1220 like the images when `crop`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise KittiFormatError(f"{path}: depth map not found")
+    try:
+        depth = np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        raise KittiFormatError(f"{path}: not a numpy .npy array ({exc})") from None
+    if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.floating):
+        raise KittiFormatError(f"{path}: expected a float (H, W) depth map, got {depth.dtype} {depth.shape}")
+    depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+    if (depth < 0).any():
+        raise KittiFormatError(f"{path}: depth holds negative values")
+    if crop:
+        h, w = IMAGE_CROP
+        if depth.shape[0] < h or depth.shape[1] < w:
+            raise KittiFormatError(f"{path}: depth is {depth.shape}, smaller than the {h}x{w} crop")
+        depth = depth[:h, :w]
+    return np.ascontiguousarray(depth)
+
+
+def write_depth(path: str | os.PathLike, depth: np.ndarray) -> None:
+    """Write a depth map, float (H, W) in metres (0 = no depth), as float32 `.npy`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npy")
+    np.save(tmp, np.asarray(depth, dtype=np.float32))
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------
+# Layout
+
+
+def sequence_dir(root: str | os.PathLike, sequence: str | int) -> Path:
+    """ROOT/sequences/XX for a sequence given as 8 or "08"."""
+    return Path(root) / "sequences" / (f"{int(sequence):02d}" if str(sequence).isdigit() else str(sequence))
+
+
+def frame_name(frame: int) -> str:
+    """The six-digit file stem of a frame: 5 -> "000005"."""
+    return f"{int(frame):06d}"
+
+
+def labelled_frames(root: str | os.PathLike, sequence: str | int) -> list[int]:
+    """Frame indices that have a `voxels/NNNNNN.label`, sorted."""
+    vox = sequence_dir(root, sequence) / "voxels"
+    if not vox.is_dir():
+        raise KittiFormatError(f"{vox}: no voxels/ folder (is this a SemanticKITTI SSC root?)")
+    return sorted(int(p.stem) for p in vox.glob("*.label") if p.stem.isdigit())
+
+
+def downsample_target(target: np.ndarray, factor: int = 2) -> np.ndarray:
+    """Downsample an SSC target by `factor` per axis with the VoxFormer release's rule.
+
+    A factor^3 block in which more than 95 % of voxels are empty (0) or ignored (255)
+    becomes whichever of 0 and 255 is more frequent in it (255 on a tie); any other block
+    takes the most frequent label among its semantic voxels (1..19; the smallest id on a
+    tie). With factor 2 a block of 8 is "more than 95 %" only when all 8 are 0 or 255.
+
+    Args:
+        target: uint8 array (X, Y, Z) of train ids 0..19 or 255; X, Y, Z divisible by factor.
+
+    Returns:
+        uint8 array (X/factor, Y/factor, Z/factor).
+    """
+    target = np.asarray(target)
+    X, Y, Z = target.shape
+    f = int(factor)
+    if X % f or Y % f or Z % f:
+        raise ValueError(f"downsample_target: shape {target.shape} is not divisible by {f}")
+    blocks = target.reshape(X // f, f, Y // f, f, Z // f, f).transpose(0, 2, 4, 1, 3, 5)
+    blocks = blocks.reshape(X // f, Y // f, Z // f, f**3)  # (x, y, z, f^3)
+    semantic = np.stack([(blocks == c).sum(-1) for c in range(1, N_CLASSES)], -1)  # (x, y, z, 19)
+    n_empty = (blocks == 0).sum(-1)
+    n_ignore = (blocks == IGNORE).sum(-1)
+    out = (semantic.argmax(-1) + 1).astype(np.uint8)
+    mostly_free = (n_empty + n_ignore) > 0.95 * f**3
+    out[mostly_free] = np.where(n_empty > n_ignore, 0, IGNORE)[mostly_free]
+    return out
