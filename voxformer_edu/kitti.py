@@ -128,9 +128,9 @@ def train_to_raw(train: np.ndarray, source: str = "prediction") -> np.ndarray:
 def completion_target(raw: np.ndarray, invalid: np.ndarray | None = None, source: str = "labels") -> np.ndarray:
     """The SSC target: train ids with the benchmark's completion remap.
 
-    Raw 0 stays 0 (empty); every other raw id that maps to train id 0 becomes 255 (it is
-    a labelled thing with no SSC class, not empty space); voxels flagged invalid (never
-    seen by the sensor along the sequence) become 255.
+    Raw 0 stays 0 (empty); the raw ids with no SSC class (1 outlier, 52 other-structure,
+    99 other-object: labelled things, not empty space) become 255 through `LEARNING_MAP`;
+    voxels flagged invalid (never seen by the sensor along the sequence) become 255.
 
     Args:
         raw: uint16 array (X, Y, Z) giving raw ids.
@@ -140,7 +140,6 @@ def completion_target(raw: np.ndarray, invalid: np.ndarray | None = None, source
         uint8 array (X, Y, Z) with values in 0..19 or 255.
     """
     target = raw_to_train(raw, source)
-    target[(target == 0) & (np.asarray(raw) != 0)] = IGNORE
     if invalid is not None:
         if invalid.shape != target.shape:
             raise KittiFormatError(f"{source}: invalid mask has shape {invalid.shape}, labels {target.shape}")
