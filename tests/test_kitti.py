@@ -109,7 +109,7 @@ def test_train_to_raw_round_trip_and_errors():
 def test_write_label_rejects_train_ids_by_mistake(tmp_path):
     train = np.zeros(kitti.GRID_SHAPE, np.uint16)
     train[0, 0, 0] = 14  # train id of fence; 14 is no raw id
-    with pytest.raises(kitti.KittiFormatError, match="does not define: \[14\]"):
+    with pytest.raises(kitti.KittiFormatError, match=r"does not define: \[14\]"):
         kitti.write_label(tmp_path / "x.label", train)
 
 
