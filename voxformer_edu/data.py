@@ -1,0 +1,116 @@
+"""A `torch.utils.data.Dataset` over SemanticKITTI SSC sequences (paper §4.1).
+
+One item per labelled frame (every 5th). VoxFormer-S reads the current image only;
+VoxFormer-T adds earlier images at `frame_offsets` (the release uses −12, −9, −6, −3;
+where an offset falls before the sequence starts, the current frame stands in).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from torch.utils.data import Dataset
+
+from voxformer_edu import geometry, kitti
+
+OFFSETS_S = (0,)  # VoxFormer-S: the current frame only
+OFFSETS_T = (0, -12, -9, -6, -3)  # VoxFormer-T: current first, then 4 earlier frames
+
+
+class SemanticKittiSSC(Dataset):
+    """Labelled frames of ROOT/sequences/XX in the SemanticKITTI SSC layout.
+
+    Args:
+        root: dataset root holding `sequences/`.
+        sequences: sequence ids, e.g. ["00"] or [8].
+        frame_offsets: frames to read per item relative to the labelled frame; the first
+            must be 0 (the current frame). `OFFSETS_S` or `OFFSETS_T`.
+        depth_dir: folder under each sequence holding one float32 `.npy` depth map per
+            frame (metres), or None to read no depth.
+        right: also read image_3 of the current frame.
+        targets: read the voxel ground truth (False for a split without labels: then
+            every 5th frame of image_2 is an item).
+
+    Each item is a dict of numpy arrays (the default collate turns them into tensors):
+        "sequence" str, "frame" int,
+        "images": uint8 (T, 370, 1220, 3) RGB, T = len(frame_offsets), current first;
+        "frames": int64 (T,) the frame index of each image;
+        "lidar_to_frame": float64 (T, 4, 4): current LiDAR frame -> LiDAR frame of image t
+            (identity for t = 0), from poses.txt;
+        "P2": float64 (3, 4), "Tr": float64 (4, 4);
+        "image_right": uint8 (370, 1220, 3) when `right`;
+        "depth": float32 (370, 1220) metres, 0 = none, when `depth_dir`;
+        "target": uint8 (256, 256, 32) train ids, 255 ignored (invalid voxels included);
+        "target_1_2": uint8 (128, 128, 16), downsampled with `kitti.downsample_target`.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        sequences,
+        frame_offsets=OFFSETS_S,
+        depth_dir: str | None = "depth",
+        right: bool = False,
+        targets: bool = True,
+    ):
+        if not frame_offsets or frame_offsets[0] != 0:
+            raise ValueError(f"frame_offsets must start with 0 (the current frame), got {frame_offsets}")
+        self.root = Path(root)
+        if not (self.root / "sequences").is_dir():
+            raise FileNotFoundError(f"{self.root}: no sequences/ folder (is this a SemanticKITTI root?)")
+        self.frame_offsets = tuple(int(o) for o in frame_offsets)
+        self.depth_dir, self.right, self.targets = depth_dir, right, targets
+        self.items: list[tuple[str, int]] = []
+        self.calib: dict[str, dict] = {}
+        self.poses: dict[str, np.ndarray] = {}
+        for seq in sequences:
+            seq_dir = kitti.sequence_dir(self.root, seq)
+            name = seq_dir.name
+            if not seq_dir.is_dir():
+                raise FileNotFoundError(f"{seq_dir}: sequence not found")
+            self.calib[name] = kitti.read_calib(seq_dir / "calib.txt")
+            self.poses[name] = kitti.read_poses(seq_dir / "poses.txt")
+            if targets:
+                frames = kitti.labelled_frames(self.root, name)
+            else:
+                n_images = len(list((seq_dir / "image_2").glob("*.png")))
+                frames = list(range(0, n_images, kitti.LABELLED_EVERY))
+            for f in frames:
+                if f >= len(self.poses[name]):
+                    raise kitti.KittiFormatError(f"{seq_dir / 'poses.txt'}: no pose for frame {f}")
+            self.items += [(name, f) for f in frames]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict:
+        seq, frame = self.items[index]
+        seq_dir = kitti.sequence_dir(self.root, seq)
+        calib, poses = self.calib[seq], self.poses[seq]
+        stem = kitti.frame_name(frame)
+        # frames before the start of the sequence fall back to the current one
+        frames = np.array([frame + o if frame + o >= 0 else frame for o in self.frame_offsets], dtype=np.int64)
+        item = {
+            "sequence": seq,
+            "frame": frame,
+            "images": np.stack([kitti.read_image(seq_dir / "image_2" / f"{kitti.frame_name(f)}.png") for f in frames]),
+            "frames": frames,
+            "lidar_to_frame": np.stack([geometry.relative_transform(poses, calib["Tr"], frame, int(f)) for f in frames]),
+            "P2": calib["P2"],
+            "Tr": calib["Tr"],
+        }
+        if self.right:
+            item["image_right"] = kitti.read_image(seq_dir / "image_3" / f"{stem}.png")
+        if self.depth_dir is not None:
+            item["depth"] = kitti.read_depth(seq_dir / self.depth_dir / f"{stem}.npy")
+        if self.targets:
+            vox = seq_dir / "voxels"
+            label_path = vox / f"{stem}.label"
+            target = kitti.completion_target(
+                kitti.read_label(label_path), kitti.read_bin(vox / f"{stem}.invalid"), str(label_path)
+            )
+            item["target"] = target
+            item["target_1_2"] = kitti.downsample_target(target)
+        return item
