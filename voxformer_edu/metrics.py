@@ -1,0 +1,338 @@
+"""Benchmark metrics of semantic scene completion (paper §4.1 metrics, §4.2 results).
+
+SemanticKITTI scores a method with one confusion matrix accumulated over every voxel of
+every frame of a split (not a mean of per-frame scores). Rows index the prediction,
+columns the target, both in train ids 0..19; voxels whose target is 255 (invalid or
+unlabelled) are never counted. From that matrix `conf`:
+
+- completion (geometry only, "is the voxel occupied?"):
+  precision = Σconf[1:, 1:] / Σconf[1:, :], recall = Σconf[1:, 1:] / Σconf[:, 1:],
+  IoU = Σconf[1:, 1:] / (Σconf − conf[0, 0]);
+- semantics: IoU_c = tp_c / (tp_c + fp_c + fn_c) for every class c, and mIoU is the mean
+  of IoU_c over the 19 semantic classes 1..19 (empty, class 0, is left out).
+
+The paper also scores three volumes ahead of the car: 12.8 m, 25.6 m and 51.2 m deep
+(`RANGES`, `crop_to_range`, `RangeMetrics`). `evaluate_predictions` reads exported
+predictions from disk like the benchmark's own script and `format_results` prints them
+like the paper's Table 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from voxformer_edu import kitti
+
+# Range (metres ahead of the car) -> ((x_start, x_stop), (y_start, y_stop)) in voxel
+# indices of the 256 x 256 x 32 grid; z is always whole. Each volume is range x range
+# metres, centred on the car sideways: 12.8 m keeps y in [-6.4, 6.4) m.
+RANGES = {
+    12.8: ((0, 64), (96, 160)),
+    25.6: ((0, 128), (64, 192)),
+    51.2: ((0, 256), (0, 256)),
+}
+DEFAULT_RANGES = (12.8, 25.6, 51.2)
+
+
+def _ratio(num, den):
+    """num / den elementwise in float64, with 0/0 (and x/0) defined as 0."""
+    num = np.asarray(num, dtype=np.float64)
+    den = np.asarray(den, dtype=np.float64)
+    return np.divide(num, den, out=np.zeros(np.broadcast(num, den).shape), where=den > 0)
+
+
+def _as_class_ids(x, name: str) -> np.ndarray:
+    """A numpy view of integer class ids from a numpy array or torch tensor."""
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x)
+    if not np.issubdtype(x.dtype, np.integer):
+        raise TypeError(
+            f"{name} has dtype {x.dtype}; expected integer class ids "
+            f"(take the argmax over the class axis of scores first)"
+        )
+    return x
+
+
+def crop_to_range(grid, range_m):
+    """Keep the part of a full-size grid that lies within one evaluation range.
+
+    Args:
+        grid: array/tensor of shape (..., 256, 256, 32) giving any per-voxel values on the
+            SemanticKITTI grid, indexed [x, y, z] (x forward, y left).
+        range_m: 12.8, 25.6 or 51.2 (metres ahead of the car; a key of `RANGES`).
+
+    Returns:
+        array/tensor of shape (..., R, R, 32) with R = range_m / 0.2 voxels: the view
+        grid[..., x0:x1, y0:y1, :] (not a copy).
+    """
+    if tuple(grid.shape[-3:]) != kitti.GRID_SHAPE:
+        raise ValueError(
+            f"crop_to_range: grid has shape {tuple(grid.shape)}, expected (..., "
+            f"{kitti.GRID_SHAPE[0]}, {kitti.GRID_SHAPE[1]}, {kitti.GRID_SHAPE[2]}) (the full SSC grid)"
+        )
+    try:
+        (x0, x1), (y0, y1) = RANGES[float(range_m)]
+    except (KeyError, ValueError, TypeError):
+        raise ValueError(f"crop_to_range: unknown range {range_m!r}, expected one of {list(RANGES)}") from None
+    return grid[..., x0:x1, y0:y1, :]
+
+
+class SSCMetrics:
+    """Confusion matrix of a whole split and the benchmark's scores computed from it.
+
+    Usage::
+
+        metrics = SSCMetrics()
+        for pred, target in batches:
+            metrics.add_batch(pred, target)
+        scores = metrics.compute()  # scores["iou"], scores["miou"], ...
+
+    Attributes:
+        n_classes: number of classes including empty (20 for SemanticKITTI).
+        confusion: int64 array (n_classes, n_classes); confusion[p, t] counts the voxels
+            predicted p whose target is t.
+    """
+
+    def __init__(self, n_classes: int = kitti.N_CLASSES):
+        if not 2 <= int(n_classes) <= kitti.IGNORE:
+            raise ValueError(f"SSCMetrics: n_classes must lie in 2..{kitti.IGNORE}, got {n_classes}")
+        self.n_classes = int(n_classes)
+        self.confusion = np.zeros((self.n_classes, self.n_classes), dtype=np.int64)
+
+    def reset(self) -> None:
+        """Forget every voxel added so far."""
+        self.confusion[:] = 0
+
+    def add_batch(self, pred, target) -> None:
+        """Count one frame or a batch of frames into the confusion matrix.
+
+        Args:
+            pred: integer array/tensor of shape (X, Y, Z) or (B, X, Y, Z) giving the
+                predicted train id of every voxel, 0..n_classes-1 (a prediction has no
+                ignore value: 255 is an error).
+            target: integer array/tensor of the same shape giving the ground-truth train
+                ids, 0..n_classes-1, or 255 for voxels that are not evaluated.
+        """
+        pred = _as_class_ids(pred, "pred")
+        target = _as_class_ids(target, "target")
+        if pred.shape != target.shape:
+            raise ValueError(f"add_batch: pred has shape {pred.shape} but target has shape {target.shape}")
+        if pred.ndim not in (3, 4):
+            raise ValueError(f"add_batch: pred and target must be (X, Y, Z) or (B, X, Y, Z), got shape {pred.shape}")
+        n = self.n_classes
+        if pred.size and (pred.min() < 0 or pred.max() >= n):
+            bad = np.unique(pred[(pred < 0) | (pred >= n)])[:10].tolist()
+            hint = ""
+            if kitti.IGNORE in bad:
+                hint = " (255 marks ignored voxels of a target; every predicted voxel needs a class)"
+            raise ValueError(f"add_batch: pred holds values {bad} outside the train ids 0..{n - 1}{hint}")
+
+        pred = pred.reshape(-1)  # (N,)
+        target = target.reshape(-1)  # (N,)
+        evaluated = target != kitti.IGNORE
+        pred, target = pred[evaluated], target[evaluated]
+        if target.size and (target.min() < 0 or target.max() >= n):
+            bad = np.unique(target[(target < 0) | (target >= n)])[:10].tolist()
+            raise ValueError(f"add_batch: target holds values {bad}; expected train ids 0..{n - 1} or {kitti.IGNORE}")
+
+        cell = pred.astype(np.int64) * n + target  # row-major index of (pred, target)
+        self.confusion += np.bincount(cell, minlength=n * n).reshape(n, n)  # (n_classes, n_classes)
+
+    def compute(self) -> dict:
+        """Scores of everything added so far, as the benchmark computes them.
+
+        Every ratio whose denominator is 0 is 0 (no NaN, no warning). In particular a
+        class that appears in neither the predictions nor the targets gets IoU 0 and
+        still counts in the mean over classes 1..19, as in the benchmark's own script
+        (it divides by union + a tiny epsilon): a split that lacks a class caps the mIoU
+        below 1 even for a perfect prediction.
+
+        Returns:
+            dict with
+            - "iou", "precision", "recall": completion scores (empty vs occupied), python
+              floats in [0, 1];
+            - "miou": python float in [0, 1], the mean of iou_per_class[1:];
+            - "iou_per_class": float64 array (n_classes,), IoU of each train id (index 0
+              is empty's IoU, not part of the mIoU);
+            - "confusion": int64 array (n_classes, n_classes), a copy of `confusion`;
+            - "n_voxels": python int, the number of evaluated voxels.
+        """
+        conf = self.confusion
+        both_occupied = conf[1:, 1:].sum()
+        tp = np.diag(conf)
+        fp = conf.sum(axis=1) - tp  # predicted c, target another class
+        fn = conf.sum(axis=0) - tp  # target c, predicted another class
+        iou_per_class = _ratio(tp, tp + fp + fn)
+        return {
+            "iou": float(_ratio(both_occupied, conf.sum() - conf[0, 0])),
+            "precision": float(_ratio(both_occupied, conf[1:, :].sum())),
+            "recall": float(_ratio(both_occupied, conf[:, 1:].sum())),
+            "miou": float(iou_per_class[1:].mean()),
+            "iou_per_class": iou_per_class,
+            "confusion": conf.copy(),
+            "n_voxels": int(conf.sum()),
+        }
+
+
+class RangeMetrics:
+    """One `SSCMetrics` per evaluation range, fed from full-size grids.
+
+    Args:
+        ranges: keys of `RANGES` to score, e.g. (12.8, 25.6, 51.2).
+        n_classes: number of classes including empty.
+    """
+
+    def __init__(self, ranges=DEFAULT_RANGES, n_classes: int = kitti.N_CLASSES):
+        ranges = tuple(float(r) for r in ranges)
+        unknown = [r for r in ranges if r not in RANGES]
+        if unknown or not ranges:
+            raise ValueError(f"RangeMetrics: ranges {list(ranges)} must be a non-empty subset of {list(RANGES)}")
+        self.per_range = {r: SSCMetrics(n_classes) for r in ranges}
+
+    def reset(self) -> None:
+        """Forget every voxel added so far, in every range."""
+        for metrics in self.per_range.values():
+            metrics.reset()
+
+    def add_batch(self, pred, target) -> None:
+        """Count full-size grids into every range.
+
+        Args:
+            pred: integer array/tensor of shape (256, 256, 32) or (B, 256, 256, 32) giving
+                predicted train ids 0..19.
+            target: integer array/tensor of the same shape giving target train ids 0..19
+                or 255 (not evaluated).
+        """
+        if tuple(pred.shape) != tuple(target.shape):
+            raise ValueError(
+                f"add_batch: pred has shape {tuple(pred.shape)} but target has shape {tuple(target.shape)}"
+            )
+        for range_m, metrics in self.per_range.items():
+            metrics.add_batch(crop_to_range(pred, range_m), crop_to_range(target, range_m))
+
+    def compute(self) -> dict:
+        """{range_m: `SSCMetrics.compute()` dict} for every range, smallest range first."""
+        return {r: self.per_range[r].compute() for r in sorted(self.per_range)}
+
+
+def evaluate_predictions(dataset_root, predictions_root, sequences, ranges=DEFAULT_RANGES) -> dict:
+    """Score exported predictions against the SSC ground truth, like the benchmark's script.
+
+    For every labelled frame NNNNNN of every sequence XX (`kitti.labelled_frames`):
+
+    - target: dataset_root/sequences/XX/voxels/NNNNNN.label (raw ids) and NNNNNN.invalid,
+      through `kitti.completion_target` (train ids, 255 where not evaluated);
+    - prediction: predictions_root/sequences/XX/predictions/NNNNNN.label in raw ids (as
+      the benchmark expects them), mapped to train ids with `kitti.raw_to_train`.
+
+    Args:
+        dataset_root: path of the SemanticKITTI root (holds sequences/XX/voxels/).
+        predictions_root: path of the root holding sequences/XX/predictions/ (may be the
+            dataset root itself).
+        sequences: sequence ids, e.g. ["08"] or [8]; a single id is accepted too.
+        ranges: keys of `RANGES` to score.
+
+    Returns:
+        {range_m: `SSCMetrics.compute()` dict}, smallest range first.
+
+    Raises:
+        KittiFormatError: a sequence without labelled frames, a missing ground-truth
+            `.invalid` or prediction file (never skipped), a file of the wrong size, a raw
+            id SemanticKITTI does not define, or a predicted raw id without a class
+            (1, 52, 99 map to 255, which is not a prediction).
+    """
+    if isinstance(sequences, (str, int)):
+        sequences = [sequences]
+    metrics = RangeMetrics(ranges)
+    for sequence in sequences:
+        frames = kitti.labelled_frames(dataset_root, sequence)
+        voxels_dir = kitti.sequence_dir(dataset_root, sequence) / "voxels"
+        if not frames:
+            raise kitti.KittiFormatError(f"{voxels_dir}: no NNNNNN.label ground-truth files")
+        predictions_dir = kitti.sequence_dir(predictions_root, sequence) / "predictions"
+        for frame in frames:
+            name = kitti.frame_name(frame)
+            label_path = voxels_dir / f"{name}.label"
+            invalid_path = voxels_dir / f"{name}.invalid"
+            prediction_path = predictions_dir / f"{name}.label"
+            for path, what in ((invalid_path, "ground-truth invalid mask"), (prediction_path, "prediction")):
+                if not path.is_file():
+                    raise kitti.KittiFormatError(f"{path}: {what} file not found")
+            raw_target = kitti.read_label(label_path)
+            target = kitti.completion_target(raw_target, kitti.read_bin(invalid_path), str(label_path))
+            raw_prediction = kitti.read_label(prediction_path)
+            prediction = kitti.raw_to_train(raw_prediction, source=str(prediction_path))
+            unclassed = prediction == kitti.IGNORE
+            if unclassed.any():
+                ids = np.unique(raw_prediction[unclassed]).tolist()
+                raise kitti.KittiFormatError(
+                    f"{prediction_path}: {int(unclassed.sum())} voxels carry raw ids {ids}, which have no "
+                    f"SSC class (they map to {kitti.IGNORE}); export a class for every voxel"
+                )
+            metrics.add_batch(prediction, target)
+    return metrics.compute()
+
+
+def format_results(results: dict) -> str:
+    """A text table of scores laid out like the paper's Table 1.
+
+    Args:
+        results: {range_m: compute-dict} as returned by `evaluate_predictions` or
+            `RangeMetrics.compute` (the "ranges" of `results_to_json` work too).
+
+    Returns:
+        The table as one string: a column per range, rows IoU, Precision, Recall, mIoU and
+        the IoU of every class 1..19, all in percent with two decimals.
+    """
+    ranges = sorted(results, key=float)
+    n_classes = len(results[ranges[0]]["iou_per_class"])
+    names = kitti.CLASS_NAMES if n_classes == kitti.N_CLASSES else [f"class {c}" for c in range(n_classes)]
+    rows = [("IoU (%)", "iou"), ("Precision (%)", "precision"), ("Recall (%)", "recall"), ("mIoU (%)", "miou")]
+    width = max(len(label) for label in [*(r[0] for r in rows), *names])
+
+    def line(label, values):
+        return f"{label:<{width}}" + "".join(f"{v:>10}" for v in values)
+
+    out = [line("Range", [f"{float(r):g}m" for r in ranges])]
+    out += [line(label, [f"{100 * results[r][key]:.2f}" for r in ranges]) for label, key in rows]
+    out.append("-" * len(out[0]))
+    for c in range(1, n_classes):
+        out.append(line(names[c], [f"{100 * results[r]['iou_per_class'][c]:.2f}" for r in ranges]))
+    return "\n".join(out)
+
+
+def results_to_json(results: dict) -> dict:
+    """Scores as plain python values, ready for `json.dumps`.
+
+    The top level carries the keys of `SSCMetrics.compute` for the largest range present
+    (51.2 m, the benchmark's own number), so a tool that reads "iou" or "miou" gets the
+    full-volume score; "ranges" holds every range.
+
+    Args:
+        results: {range_m: compute-dict} as returned by `evaluate_predictions`.
+
+    Returns:
+        {"iou", "precision", "recall", "miou": floats in [0, 1]; "iou_per_class": 20
+        floats; "confusion": list of lists of ints (rows = prediction); "n_voxels": int;
+        "range": the largest range in metres; "ranges": {"12.8": {same keys}, ...}}.
+    """
+
+    def plain(scores):
+        return {
+            "iou": float(scores["iou"]),
+            "precision": float(scores["precision"]),
+            "recall": float(scores["recall"]),
+            "miou": float(scores["miou"]),
+            "iou_per_class": np.asarray(scores["iou_per_class"], dtype=np.float64).tolist(),
+            "confusion": np.asarray(scores["confusion"], dtype=np.int64).tolist(),
+            "n_voxels": int(scores["n_voxels"]),
+        }
+
+    ranges = sorted(results, key=float)
+    return {
+        **plain(results[ranges[-1]]),
+        "range": float(ranges[-1]),
+        "ranges": {f"{float(r):g}": plain(results[r]) for r in ranges},
+    }
