@@ -1,0 +1,350 @@
+"""Figures (viz.py) on small synthetic grids, and rerun recordings (record.py) read back."""
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display in tests; set before any figure is made
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from voxformer_edu import geometry, kitti, record, viz
+
+P2 = np.array([[718.856, 0, 607.1928, 45.38225], [0, 718.856, 185.2157, -0.1130887], [0, 0, 1, 0.003779761]])
+TR = np.eye(4)
+TR[:3] = np.array(
+    [
+        4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02,
+        -7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02,
+        9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01,
+    ]
+).reshape(3, 4)
+
+CAR, ROAD, VEGETATION = 1, 9, 15
+
+
+@pytest.fixture(autouse=True)
+def close_figures():
+    yield
+    plt.close("all")
+
+
+N = 32  # the small test grid is N x N x 4: 1.6 m voxels spanning the SSC volume
+
+
+def small_grid():
+    """A 32 x 32 x 4 grid with a few known columns."""
+    g = np.zeros((N, N, 4), dtype=np.uint8)
+    g[2, 5, 0] = ROAD
+    g[2, 5, 2] = CAR  # highest voxel of column (2, 5)
+    g[4, 1, 1] = VEGETATION
+    g[4, 1, 3] = kitti.IGNORE  # ignored voxel on top of vegetation
+    g[N - 1, N - 1, 0] = ROAD  # far left corner of the volume
+    g[2, 6, 1] = ROAD  # behind the car, seen from the right side
+    return g
+
+
+# ----------------------------------------------------------------------------------------
+# Pure images
+
+
+def test_bev_image_pixels_are_the_highest_voxel_class():
+    img = viz.bev_image(small_grid())
+    assert img.shape == (N, N, 3) and img.dtype == np.uint8
+    # pixel (r, c) shows column (x, y) = (X - 1 - r, Y - 1 - c)
+    np.testing.assert_array_equal(img[N - 1 - 2, N - 1 - 5], kitti.CLASS_COLORS[CAR])
+    np.testing.assert_array_equal(img[N - 1 - 4, N - 1 - 1], viz.IGNORED_COLOR)
+    np.testing.assert_array_equal(img[0, 0], kitti.CLASS_COLORS[ROAD])  # largest x and y: top left
+    np.testing.assert_array_equal(img[N - 1, N - 1], viz.BACKGROUND_COLOR)  # empty column
+    assert (np.all(img == viz.BACKGROUND_COLOR, axis=-1)).sum() == N * N - 4
+
+
+def test_bev_image_hide_ignored_shows_the_voxel_below():
+    img = viz.bev_image(small_grid(), hide_ignored=True)
+    np.testing.assert_array_equal(img[N - 1 - 4, N - 1 - 1], kitti.CLASS_COLORS[VEGETATION])
+
+
+def test_bev_image_of_bool_grid_uses_occupied_colour():
+    img = viz.bev_image(small_grid() > 0, background=(0, 0, 0))
+    np.testing.assert_array_equal(img[N - 1 - 2, N - 1 - 5], viz.OCCUPIED_COLOR)
+    np.testing.assert_array_equal(img[N - 1, N - 1], (0, 0, 0))
+
+
+def test_side_image_shows_the_voxel_nearest_the_right_side():
+    img = viz.side_image(small_grid())
+    assert img.shape == (4, N, 3)
+    # pixel (r, c) shows the row of voxels (x, z) = (c, Z - 1 - r); smallest y wins
+    np.testing.assert_array_equal(img[4 - 1 - 1, 2], kitti.CLASS_COLORS[ROAD])  # (2, 6, 1): only voxel at x=2, z=1
+    np.testing.assert_array_equal(img[4 - 1 - 2, 2], kitti.CLASS_COLORS[CAR])
+    np.testing.assert_array_equal(img[4 - 1 - 1, 4], kitti.CLASS_COLORS[VEGETATION])
+    np.testing.assert_array_equal(img[0, 4], viz.IGNORED_COLOR)
+    np.testing.assert_array_equal(img[0, 0], viz.BACKGROUND_COLOR)
+
+
+def test_side_image_nearest_voxel_hides_the_one_behind():
+    g = np.zeros((N, N, 4), dtype=np.uint8)
+    g[3, 2, 0] = CAR
+    g[3, 6, 0] = ROAD
+    np.testing.assert_array_equal(viz.side_image(g)[3, 3], kitti.CLASS_COLORS[CAR])
+
+
+def test_occupied_voxels_centres_match_geometry():
+    g = small_grid()
+    centres, labels = viz.occupied_voxels(g)
+    idx = np.argwhere(g > 0)
+    full = geometry.voxel_centers(g.shape, 1.6, kitti.VOX_ORIGIN)
+    np.testing.assert_allclose(centres, full[idx[:, 0], idx[:, 1], idx[:, 2]], rtol=1e-6)
+    np.testing.assert_array_equal(labels, g[g > 0])
+    centres, labels = viz.occupied_voxels(g, hide_ignored=True)
+    assert len(centres) == 5 and kitti.IGNORE not in labels
+    centres, labels = viz.occupied_voxels(g > 0)
+    assert labels is None and len(centres) == 6
+
+
+@pytest.mark.parametrize("shape, size", [((256, 256, 32), 0.2), ((128, 128, 16), 0.4), ((N, N, 4), 1.6)])
+def test_grid_voxel_size(shape, size):
+    assert viz.grid_voxel_size(shape) == pytest.approx(size)
+
+
+def test_grid_voxel_size_rejects_a_grid_off_the_volume():
+    with pytest.raises(ValueError, match="voxel_size"):
+        viz.grid_voxel_size((256, 128, 32))
+
+
+# ----------------------------------------------------------------------------------------
+# Figures
+
+
+@pytest.mark.parametrize("shape", [(256, 256, 32), (128, 128, 16)])
+def test_bev_axes_in_metres(shape):
+    g = np.zeros(shape, dtype=np.uint8)
+    g[0, shape[1] // 2, 0] = CAR  # just ahead of the ego car, just left of its axis
+    ax = viz.bev(g)
+    assert ax.get_xlim() == pytest.approx((25.6, -25.6))  # y left points left
+    assert ax.get_ylim() == pytest.approx((0.0, 51.2))  # x forward points up
+    shown = ax.images[0].get_array()
+    assert shown.shape == (shape[0], shape[1], 3)
+    np.testing.assert_array_equal(shown[-1, shape[1] // 2 - 1], kitti.CLASS_COLORS[CAR])  # bottom middle
+
+
+def test_side_view_axes_in_metres():
+    ax = viz.side_view(small_grid())
+    assert ax.get_xlim() == pytest.approx((0.0, 51.2))
+    assert ax.get_ylim() == pytest.approx((-2.0, 4.4))
+
+
+def test_show_image_and_depth():
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (6, 8, 3), dtype=np.uint8)
+    ax = viz.show_image(image, title="cam2")
+    np.testing.assert_array_equal(ax.images[0].get_array(), image)
+    assert ax.get_title() == "cam2"
+
+    depth = np.zeros((6, 8))
+    depth[2, 3] = 12.5
+    ax = viz.show_depth(image, depth, max_depth=50)
+    overlay = ax.images[1].get_array()
+    assert overlay.mask.sum() == 6 * 8 - 1 and overlay[2, 3] == 12.5  # depth 0 is transparent
+    assert ax.images[1].get_clim() == (0.0, 50)
+    colorbar_axes = [a for a in ax.figure.axes if a is not ax]
+    assert len(colorbar_axes) == 1 and colorbar_axes[0].get_ylabel() == "depth (m)"
+
+
+def test_voxels_3d_caps_the_count_deterministically():
+    g = np.zeros((8, 8, 1), dtype=np.uint8)
+    g[:, :, 0] = ROAD  # 64 voxels of 6.4 m
+    ax = viz.voxels_3d(g, max_voxels=10)
+    xs, ys, zs = ax.collections[0]._offsets3d
+    assert len(xs) == 10
+    centres, _ = viz.occupied_voxels(g)
+    np.testing.assert_allclose([xs[0], ys[0], zs[0]], centres[0])  # the first and last are kept
+    np.testing.assert_allclose([xs[-1], ys[-1], zs[-1]], centres[-1])
+    again = viz.voxels_3d(g, max_voxels=10).collections[0]._offsets3d
+    np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(xs))
+    assert len(viz.voxels_3d(g).collections[0]._offsets3d[0]) == 64
+
+
+def test_voxels_3d_needs_a_3d_axes():
+    _, ax = plt.subplots()
+    with pytest.raises(ValueError, match="3D Axes"):
+        viz.voxels_3d(small_grid(), ax=ax)
+
+
+def test_legend_lists_class_names():
+    _, ax = plt.subplots()
+    viz.legend(ax, classes=[CAR, ROAD, 255])
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["car", "road", "ignored"]
+    viz.legend(ax)
+    assert len(ax.get_legend().get_texts()) == 19
+    with pytest.raises(ValueError, match="train ids"):
+        viz.legend(ax, classes=[42])
+
+
+def test_class_iou_bars_heights_are_percent():
+    iou = np.linspace(0.0, 0.95, 20)
+    ax = viz.class_iou_bars(iou)
+    heights = [p.get_height() for p in ax.patches]
+    np.testing.assert_allclose(heights, iou[1:] * 100)  # entry 0 (empty) is skipped
+    assert [t.get_text() for t in ax.get_xticklabels()] == list(kitti.CLASS_NAMES[1:])
+    ax = viz.class_iou_bars(iou[1:], reference=np.full(19, 0.25))
+    assert len(ax.patches) == 38 and ax.patches[-1].get_height() == pytest.approx(25.0)
+
+
+def test_class_iou_bars_rejects_percent_and_wrong_length():
+    with pytest.raises(ValueError, match="fractions"):
+        viz.class_iou_bars(np.full(20, 25.0))
+    with pytest.raises(ValueError, match=r"\(20,\) or \(19,\)"):
+        viz.class_iou_bars(np.zeros(18))
+
+
+def test_error_vs_distance_plots_the_given_points():
+    centres = np.array([5.0, 15.0, 25.0])
+    errors = np.array([0.3, np.nan, 2.1])
+    ax = viz.error_vs_distance(centres, errors, label="SGBM")
+    x, y = ax.lines[0].get_data()
+    np.testing.assert_array_equal(x, centres)
+    np.testing.assert_array_equal(y, errors)
+    assert ax.get_legend().get_texts()[0].get_text() == "SGBM"
+    with pytest.raises(ValueError, match="same length"):
+        viz.error_vs_distance(centres, errors[:2])
+
+
+def test_viz_bad_inputs_raise_clear_errors():
+    with pytest.raises(ValueError, match=r"labels must be a voxel grid of shape \(X, Y, Z\)"):
+        viz.bev_image(np.zeros((N, N), dtype=np.uint8))
+    bad = small_grid()
+    bad[0, 0, 0] = 40  # a raw id, not a train id
+    with pytest.raises(ValueError, match=r"\[40\]"):
+        viz.bev(bad)
+    with pytest.raises(ValueError, match="dtype float"):
+        viz.side_image(np.zeros((N, N, 4)))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        viz.show_image(np.zeros((6, 8, 3), dtype=np.float32))
+    with pytest.raises(ValueError, match="depth must have the image's shape"):
+        viz.show_depth(np.zeros((6, 8, 3), dtype=np.uint8), np.zeros((8, 6)))
+
+
+# ----------------------------------------------------------------------------------------
+# Recordings
+
+
+def chunks_of(path, entity):
+    return [c for c in RrdReader(path).stream() if c.entity_path == "/" + entity]
+
+
+def component_values(path, entity, component):
+    """Flattened values of `component` over every row logged to `entity`."""
+    values = []
+    for chunk in chunks_of(path, entity):
+        batch = chunk.to_record_batch()
+        if component in batch.schema.names:
+            values.extend(batch.column(component).flatten().to_pylist())
+    return values
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rrd") / "scene.rrd"
+    rng = np.random.default_rng(0)
+    prediction = np.zeros((128, 128, 16), dtype=np.uint8)
+    prediction[rng.random(prediction.shape) < 0.02] = CAR
+    prediction[rng.random(prediction.shape) < 0.01] = kitti.IGNORE
+    image = rng.integers(0, 256, (6, 8, 3), dtype=np.uint8)
+    depth = np.full((6, 8), 20.0)
+    with record.Recorder(path) as rec:
+        rec.log_camera("world/camera", image, P2, TR, depth=depth)
+        rec.log_points("world/pseudo_points", rng.normal(size=(50, 3)), class_ids=np.full(50, ROAD))
+        rec.log_voxels("world/prediction", prediction)
+        rec.set_frame(1)
+        rec.log_voxels("world/m_in", prediction > 0, voxel_size=0.4)
+        rec.log_voxels("world/ground_truth", prediction, show_ignored=True)
+        rec.log_voxels("world/errors", prediction, color=(230, 30, 30))
+    return path, prediction
+
+
+def test_recording_holds_the_expected_entities(recording):
+    path, _ = recording
+    entities = record.read_entities(path)
+    assert {"ViewCoordinates:xyz", "AnnotationContext:context"} <= entities["world"]
+    assert {"Transform3D:translation", "Transform3D:mat3x3", "Pinhole:image_from_camera",
+            "Pinhole:resolution"} <= entities["world/camera"]
+    assert "Image:buffer" in entities["world/camera/image"]
+    assert {"DepthImage:buffer", "DepthImage:meter"} <= entities["world/camera/depth"]
+    assert {"Points3D:positions", "Points3D:class_ids"} <= entities["world/pseudo_points"]
+    for name in ("prediction", "m_in", "ground_truth"):
+        assert {"Boxes3D:centers", "Boxes3D:half_sizes"} <= entities[f"world/{name}"]
+    assert "Boxes3D:class_ids" not in entities["world/m_in"]  # a bool grid has no classes
+    assert not any(e.startswith("__") for e in entities)
+
+
+def test_recording_boxes_match_the_grid(recording):
+    path, prediction = recording
+    n_car = int((prediction == CAR).sum())
+    n_all = int((prediction > 0).sum())
+    assert component_values(path, "world/prediction", "Boxes3D:class_ids") == [CAR] * n_car  # 255 not drawn
+    centres = np.array(component_values(path, "world/prediction", "Boxes3D:centers"))
+    expected, _ = viz.occupied_voxels(prediction, hide_ignored=True)
+    np.testing.assert_allclose(centres, expected, rtol=1e-6)
+    np.testing.assert_allclose(component_values(path, "world/prediction", "Boxes3D:half_sizes"), [[0.2] * 3])
+    assert len(component_values(path, "world/m_in", "Boxes3D:centers")) == n_all
+    assert component_values(path, "world/m_in", "Boxes3D:colors") == [0x5A5A5AFF]  # OCCUPIED_COLOR as RGBA
+    assert component_values(path, "world/errors", "Boxes3D:colors") == [0xE61E1EFF]
+    assert len(component_values(path, "world/errors", "Boxes3D:class_ids")) == n_car
+    ids = component_values(path, "world/ground_truth", "Boxes3D:class_ids")
+    assert len(ids) == n_all and ids.count(kitti.IGNORE) == n_all - n_car
+
+
+def test_recording_frame_timeline(recording):
+    path, _ = recording
+    frames = {}
+    for entity in ("world/camera", "world/camera/image", "world/m_in"):
+        chunks = chunks_of(path, entity)
+        assert chunks and all(c.timeline_names == ["frame"] for c in chunks)  # log_time is switched off
+        frames[entity] = {f for c in chunks for f in c.to_record_batch().column("frame").to_pylist()}
+    assert frames == {"world/camera": {0}, "world/camera/image": {0}, "world/m_in": {1}}
+    assert all(c.is_static for c in chunks_of(path, "world"))
+
+
+def test_recorded_camera_pose_reprojects_like_geometry(recording):
+    path, _ = recording
+    translation = np.array(component_values(path, "world/camera", "Transform3D:translation")[0])
+    R = np.array(component_values(path, "world/camera", "Transform3D:mat3x3")[0]).reshape(3, 3, order="F")
+    K = np.array(component_values(path, "world/camera", "Pinhole:image_from_camera")[0]).reshape(3, 3, order="F")
+    assert component_values(path, "world/camera", "Pinhole:resolution") == [[8.0, 6.0]]  # (W, H)
+    # A LiDAR point seen through the logged camera-2 pose and K lands where P2 @ Tr puts it.
+    points = np.array([[10.0, 2.0, 0.5], [30.0, -5.0, 1.0], [6.0, 0.0, -1.0]])
+    cam = (points - translation) @ R  # world -> camera 2: R^T (p - position)
+    uv = cam[:, :2] @ K[:2, :2].T / cam[:, 2:] + K[:2, 2]
+    uv_ref, depth_ref = geometry.project_to_image(points, P2, TR)
+    np.testing.assert_allclose(uv, uv_ref, atol=1e-3)
+    np.testing.assert_allclose(cam[:, 2], depth_ref, atol=1e-5)
+    # camera 2 sits about 6 cm left (+y in the LiDAR frame) of camera 0
+    cam0_position = np.linalg.inv(TR)[:3, 3]
+    assert 0.05 < (translation - cam0_position)[1] < 0.07
+
+
+def test_recorder_rejects_bad_input(tmp_path):
+    image = np.zeros((6, 8, 3), dtype=np.uint8)
+    with record.Recorder(tmp_path / "bad.rrd") as rec:
+        with pytest.raises(ValueError, match=r"shape \(X, Y, Z\)"):
+            rec.log_voxels("world/prediction", np.zeros((128, 128), dtype=np.uint8))
+        with pytest.raises(ValueError, match=r"image must be a uint8 RGB array of shape \(H, W, 3\)"):
+            rec.log_camera("world/camera", np.zeros((6, 8)), P2, TR)
+        with pytest.raises(ValueError, match="uint8 RGB"):
+            rec.log_camera("world/camera", image.astype(np.float32), P2, TR)
+        with pytest.raises(ValueError, match="P2 must be a"):
+            rec.log_camera("world/camera", image, P2[:, :3], TR)
+        with pytest.raises(ValueError, match="depth must have the image's shape"):
+            rec.log_camera("world/camera", image, P2, TR, depth=np.zeros((8, 6)))
+        with pytest.raises(ValueError, match=r"points must have shape \(N, 3\)"):
+            rec.log_points("world/points", np.zeros((5, 2)))
+        with pytest.raises(ValueError, match="colors must be uint8"):
+            rec.log_points("world/points", np.zeros((5, 3)), colors=np.zeros((5, 3)))
+        with pytest.raises(ValueError, match="color must be one RGB triple"):
+            rec.log_voxels("world/prediction", np.ones((128, 128, 16), dtype=bool), color=(1, 2))
+        with pytest.raises(ValueError, match="class_ids must have shape"):
+            rec.log_points("world/points", np.zeros((5, 3)), class_ids=np.zeros(4))
+    with pytest.raises(RuntimeError, match="closed"):
+        rec.log_points("world/points", np.zeros((5, 3)))
+    assert "world/prediction" not in record.read_entities(tmp_path / "bad.rrd")

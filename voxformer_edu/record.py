@@ -1,0 +1,226 @@
+"""Rerun recordings of every intermediate 3D state (rerun-sdk 0.41), for demos and teaching.
+
+A `Recorder` writes one `.rrd` file that the Rerun viewer opens (`rerun scene.rrd`); it
+never starts or connects to a viewer itself. Everything lives under the entity "world",
+which is the LiDAR frame with Z up (x forward, y left, z up; metres), the frame of the SSC
+grid. Entity paths are the caller's choice; a typical set is::
+
+    world/camera           camera 2: pose, pinhole, world/camera/image, world/camera/depth
+    world/pseudo_points    the pseudo point cloud from depth (paper Eq. 1)
+    world/m_in, world/m_out  stage-1 occupancy before and after correction (§3.3)
+    world/proposals        the voxel queries kept by the proposal (Eq. 2)
+    world/prediction       stage-2 output; world/ground_truth; world/errors
+
+An AnnotationContext on "world" gives each class id its SemanticKITTI name and colour
+(255 is "ignored", light grey), so voxel boxes and points only carry class ids. That
+setup is static; everything else is stamped on the "frame" sequence timeline
+(`Recorder.set_frame`), the only timeline of the file (rerun's wall-clock "log_time" is
+switched off).
+
+`read_entities` reads a file back with `rerun.chunk.RrdReader` to check what it holds.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from voxformer_edu.geometry import split_projection
+from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES, VOX_ORIGIN
+from voxformer_edu.viz import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, grid_voxel_size, occupied_voxels
+
+WORLD = "world"  # root entity: the LiDAR frame, Z up
+
+
+def class_annotations() -> rr.AnnotationContext:
+    """The AnnotationContext of the 20 SSC classes (ids 0..19) plus 255 "ignored" (grey)."""
+    infos = [rr.AnnotationInfo(id=c, label=CLASS_NAMES[c], color=tuple(int(v) for v in CLASS_COLORS[c]))
+             for c in range(N_CLASSES)]
+    infos.append(rr.AnnotationInfo(id=IGNORE, label="ignored", color=IGNORED_COLOR))
+    return rr.AnnotationContext(infos)
+
+
+class Recorder:
+    """Write intermediate 3D states of the pipeline to a `.rrd` file.
+
+    Use it as a context manager (the file is complete when the block exits) or call
+    `close()`. What is logged before the first `set_frame` goes to frame 0::
+
+        with Recorder("scene.rrd") as rec:
+            rec.set_frame(0)
+            rec.log_camera("world/camera", image, calib["P2"], calib["Tr"], depth=depth)
+            rec.log_voxels("world/prediction", prediction)
+
+    Args:
+        path: the `.rrd` file to write (its folder is created; an existing file is replaced).
+        application_id: the application id the viewer groups recordings by.
+    """
+
+    def __init__(self, path: str | os.PathLike, application_id: str = "voxformer_edu"):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._stream = rr.RecordingStream(application_id)
+        self._stream.set_log_time_enabled(False)  # the "frame" timeline is the only clock
+        self._stream.save(self.path)
+        self._closed = False
+        self._log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._log(WORLD, class_annotations(), static=True)
+        self.set_frame(0)
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+    def _log(self, entity: str, *archetypes, static: bool = False) -> None:
+        if self._closed:
+            raise RuntimeError(f"Recorder({self.path}) is closed; nothing more can be logged to it")
+        self._stream.log(entity, *archetypes, static=static, strict=True)
+
+    def set_frame(self, frame: int) -> None:
+        """Stamp what is logged next with `frame` on the "frame" sequence timeline."""
+        self._stream.set_time("frame", sequence=int(frame))
+
+    def log_camera(self, entity: str, image, P2, Tr, depth=None) -> None:
+        """Log camera 2: its pose in the LiDAR frame, its pinhole model, image and depth.
+
+        The pose is that of camera 2, not camera 0: `Tr` maps LiDAR points to camera 0 and
+        camera 2 is camera 0 shifted by t (`geometry.split_projection`), so a LiDAR point X
+        sits at R X + T + t in camera 2 (R, T from `Tr`); the Transform3D logged at
+        `entity` is the inverse of that map. Camera axes are RDF (x right, y down, z forward).
+        The image goes to `entity/image`, the depth to `entity/depth`.
+
+        Args:
+            entity: entity path of the camera, e.g. "world/camera".
+            image: uint8 array of shape (H, W, 3) giving the RGB image.
+            P2: array of shape (3, 4) giving camera 2's projection matrix (pixels).
+            Tr: array of shape (4, 4) giving the LiDAR -> camera-0 transform (metres).
+            depth: optional float array of shape (H, W) giving camera-2 depth in metres
+                (0 = none), logged as a DepthImage with 1 unit = 1 m.
+        """
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(f"image must be a uint8 RGB array of shape (H, W, 3), got {image.dtype} {image.shape}")
+        P2 = np.asarray(P2, dtype=np.float64)
+        Tr = np.asarray(Tr, dtype=np.float64)
+        if P2.shape != (3, 4):
+            raise ValueError(f"P2 must be a (3, 4) projection matrix, got shape {P2.shape}")
+        if Tr.shape != (4, 4):
+            raise ValueError(f"Tr must be a (4, 4) LiDAR -> camera-0 transform, got shape {Tr.shape}")
+        H, W = image.shape[:2]
+        K, t = split_projection(P2)
+        cam2_from_lidar = Tr.copy()
+        cam2_from_lidar[:3, 3] += t
+        lidar_from_cam2 = np.linalg.inv(cam2_from_lidar)
+        self._log(entity, rr.Transform3D(translation=lidar_from_cam2[:3, 3], mat3x3=lidar_from_cam2[:3, :3]))
+        self._log(entity, rr.Pinhole(image_from_camera=K, resolution=[W, H], camera_xyz=rr.ViewCoordinates.RDF))
+        self._log(f"{entity}/image", rr.Image(image))
+        if depth is not None:
+            depth = np.asarray(depth, dtype=np.float32)
+            if depth.shape != (H, W):
+                raise ValueError(f"depth must have the image's shape {(H, W)} (H, W), got {depth.shape}")
+            depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+            self._log(f"{entity}/depth", rr.DepthImage(depth, meter=1.0))
+
+    def log_points(self, entity: str, points, colors=None, class_ids=None, radii: float = 0.05) -> None:
+        """Log a point cloud in the LiDAR frame.
+
+        Args:
+            entity: entity path, e.g. "world/pseudo_points".
+            points: float array of shape (N, 3) giving LiDAR-frame points in metres.
+            colors: optional uint8 array of shape (N, 3) or (3,) giving RGB per point (or
+                one for all).
+            class_ids: optional integer array of shape (N,) giving train ids (0..19, 255),
+                coloured by the annotation context when `colors` is None.
+            radii: point radius in metres.
+        """
+        points = np.asarray(points, dtype=np.float32)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+        N = len(points)
+        if colors is not None:
+            colors = np.asarray(colors)
+            if colors.shape not in ((N, 3), (3,)) or colors.dtype != np.uint8:
+                raise ValueError(f"colors must be uint8 of shape ({N}, 3) or (3,), got {colors.dtype} {colors.shape}")
+        if class_ids is not None:
+            class_ids = np.asarray(class_ids)
+            if class_ids.shape != (N,):
+                raise ValueError(f"class_ids must have shape ({N},), one per point, got {class_ids.shape}")
+            class_ids = class_ids.astype(np.uint16)
+        self._log(entity, rr.Points3D(points, colors=colors, class_ids=class_ids, radii=radii))
+
+    def log_voxels(self, entity: str, grid, voxel_size=None, origin=VOX_ORIGIN, show_ignored: bool = False,
+                   color=None) -> None:
+        """Log the occupied voxels of a grid as solid boxes at the voxel centres.
+
+        A train-id grid draws every voxel that is not 0 (empty) with its class id, so the
+        annotation context colours and names it; 255 is drawn (as "ignored") only when
+        `show_ignored`. A bool grid draws its True voxels in `OCCUPIED_COLOR`. The boxes
+        are built in one vectorised step; about 100k of them log in well under a second.
+
+        Args:
+            entity: entity path, e.g. "world/prediction".
+            grid: array of shape (X, Y, Z) giving train ids (0..19, 255) or booleans,
+                indexed [x, y, z] in the LiDAR frame.
+            voxel_size: voxel edge in metres; None infers it from the shape (0.2 for
+                256 x 256 x 32, 0.4 for 128 x 128 x 16).
+            origin: (3,) outer corner of voxel (0, 0, 0) in the LiDAR frame, metres.
+            show_ignored: also draw voxels labelled 255.
+            color: optional (3,) uint8 RGB for every box, overriding the class colours
+                (the class ids are still logged, e.g. for an "errors" layer in red).
+        """
+        grid = check_voxel_grid(grid, "grid")
+        size = grid_voxel_size(grid.shape) if voxel_size is None else float(voxel_size)
+        centres, labels = occupied_voxels(grid, size, origin, hide_ignored=not show_ignored)
+        if color is None and labels is None:
+            color = OCCUPIED_COLOR
+        colors = None
+        if color is not None:
+            colors = np.asarray(color)
+            if colors.shape != (3,):
+                raise ValueError(f"color must be one RGB triple of shape (3,), got shape {colors.shape}")
+            colors = colors.astype(np.uint8).reshape(1, 3)  # (1, 3)
+        class_ids = None if labels is None else labels.astype(np.uint16)
+        # One half-size and one colour are shared by all boxes (rerun repeats a single value).
+        self._log(entity, rr.Boxes3D(centers=centres, half_sizes=[[size / 2] * 3], class_ids=class_ids,
+                                     colors=colors, fill_mode="solid"))
+
+    def close(self) -> None:
+        """Flush everything and close the file (also done on leaving a `with` block)."""
+        if self._closed:
+            return
+        self._stream.flush()
+        self._stream.disconnect()
+        self._closed = True
+
+
+def read_entities(path: str | os.PathLike) -> dict[str, set[str]]:
+    """Entity paths of a saved recording and the components logged to each.
+
+    Args:
+        path: a `.rrd` file written by `Recorder` (closed).
+
+    Returns:
+        dict from entity path, written as it was logged ("world/camera", no leading
+        slash), to the set of its component names ("Pinhole:image_from_camera",
+        "Boxes3D:centers", ...); rerun's own entities (such as "__properties") are left out.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such recording")
+    entities: dict[str, set[str]] = {}
+    for chunk in RrdReader(path).stream():
+        entity = chunk.entity_path.lstrip("/")
+        if entity.startswith("__"):
+            continue
+        components = entities.setdefault(entity, set())
+        for field in chunk.to_record_batch().schema:
+            meta = field.metadata or {}
+            if meta.get(b"rerun:kind") == b"data":
+                components.add(meta[b"rerun:component"].decode())
+    return entities
