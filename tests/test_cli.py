@@ -1,0 +1,54 @@
+"""The command line: evaluate on a hand-written layout, errors as messages."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from voxformer_edu import cli, kitti
+
+
+def write_frame(root, seq, frame, raw, invalid=None, folder="voxels"):
+    seq_dir = kitti.sequence_dir(root, seq)
+    kitti.write_label(seq_dir / folder / f"{frame:06d}.label", raw)
+    if folder == "voxels":
+        kitti.write_bin(seq_dir / folder / f"{frame:06d}.invalid", np.zeros(kitti.GRID_SHAPE, bool) if invalid is None else invalid)
+
+
+def test_evaluate_json_round_trip(tmp_path, capsys):
+    raw = np.zeros(kitti.GRID_SHAPE, np.uint16)
+    raw[0:10, 120:130, 0:2] = 40  # road, inside the 12.8 m volume
+    raw[100:110, 0:10, 5:8] = 50  # building, only in the 51.2 m volume
+    write_frame(tmp_path / "gt", "08", 0, raw)
+    pred = raw.copy()
+    pred[100:110, 0:10, 5:8] = 10  # the building predicted as a car: geometry right, class wrong
+    write_frame(tmp_path / "pred", "08", 0, pred, folder="predictions")
+
+    code = cli.main(["evaluate", "--dataset", str(tmp_path / "gt"), "--predictions", str(tmp_path / "pred"),
+                     "--sequences", "08", "--json"])
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["iou"] == 1.0 and out["precision"] == 1.0 and out["recall"] == 1.0
+    # road IoU 1, building 0 (missed), car 0 (all false positives): mIoU = 1/19
+    assert np.isclose(out["miou"], 1 / 19)
+    assert out["iou_per_class"][9] == 1.0 and out["iou_per_class"][13] == 0.0
+    assert np.isclose(out["ranges"]["12.8"]["miou"], 1 / 19) and out["ranges"]["12.8"]["iou"] == 1.0
+
+    code = cli.main(["evaluate", "--dataset", str(tmp_path / "gt"), "--predictions", str(tmp_path / "pred"),
+                     "--sequences", "8"])
+    table = capsys.readouterr().out
+    assert code == 0 and "mIoU (%)" in table and "road" in table and "100.00" in table
+
+
+def test_evaluate_missing_prediction_is_a_message(tmp_path, capsys):
+    write_frame(tmp_path, "00", 0, np.zeros(kitti.GRID_SHAPE, np.uint16))
+    code = cli.main(["evaluate", "--dataset", str(tmp_path), "--predictions", str(tmp_path / "none"), "--sequences", "00"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "000000.label: prediction file not found" in err and "Traceback" not in err
+
+
+def test_module_entry_point():
+    out = subprocess.run([sys.executable, "-m", "voxformer_edu", "--help"], capture_output=True, text=True, check=True)
+    assert "demo" in out.stdout and "synth" in out.stdout and "evaluate" in out.stdout
