@@ -72,7 +72,7 @@ def test_torch_and_numpy_agree():
     np.testing.assert_array_equal(gt.numpy(), gn)
     uvn, dn = geometry.project_to_image(pn, P2, TR)
     uvt, dt = geometry.project_to_image(pt, P2, TR)
-    np.testing.assert_allclose(uvt.numpy(), uvn, rtol=1e-12)
+    np.testing.assert_allclose(uvt.numpy(), uvn, rtol=1e-12, atol=1e-9)
 
 
 def test_voxel_centres_follow_the_benchmark_convention():
@@ -132,3 +132,19 @@ def test_voxel_centres_voxelize_back(shape):
     grid = geometry.voxelize(c, shape, size)
     assert grid.all()
     assert kitti.GRID_SHAPE == (256, 256, 32)
+
+
+def test_projection_is_batched_over_frames():
+    rng = np.random.default_rng(4)
+    points = rng.uniform([1, -20, -2], [50, 20, 4], (7, 3))
+    Ts = np.stack([np.eye(4), np.eye(4)])
+    Ts[1, :3, 3] = [1.0, 0.5, 0.0]
+    Tr_batch = TR @ Ts  # (2, 4, 4): a different pose per frame
+    uv, d = geometry.project_to_image(torch.from_numpy(points), torch.from_numpy(P2), torch.from_numpy(Tr_batch))
+    assert uv.shape == (2, 7, 2) and d.shape == (2, 7)
+    for t in range(2):
+        uv_t, d_t = geometry.project_to_image(points, P2, Tr_batch[t])
+        np.testing.assert_allclose(uv[t].numpy(), uv_t, rtol=1e-12)
+        np.testing.assert_allclose(d[t].numpy(), d_t, rtol=1e-12)
+    hits = geometry.image_hits(uv, d, (370, 1220))
+    assert hits.shape == (2, 7)

@@ -172,22 +172,28 @@ def voxelize(points, shape=GRID_SHAPE, voxel_size=VOXEL_SIZE, origin=VOX_ORIGIN)
 def project_to_image(points, P2, Tr):
     """Project LiDAR-frame points into camera 2 with the full P2.
 
+    Batched over any leading dimensions, which broadcast between the three arguments;
+    torch tensors stay on their device.
+
     Args:
-        points: (N, 3) LiDAR-frame points in metres (numpy or torch).
-        P2: (3, 4) projection matrix of camera 2.
-        Tr: (4, 4) LiDAR -> camera-0 transform.
+        points: (..., N, 3) LiDAR-frame points in metres (numpy or torch).
+        P2: (..., 3, 4) projection matrix of camera 2.
+        Tr: (..., 4, 4) LiDAR -> camera-0 transform.
 
     Returns:
-        uv: (N, 2) pixel coordinates (u = column, v = row; pixel centres at integers).
-        depth: (N,) depth along camera 2's optical axis in metres (<= 0 behind the camera).
+        uv: (..., N, 2) pixel coordinates (u = column, v = row; pixel centres at integers).
+        depth: (..., N) depth along camera 2's optical axis in metres (<= 0 behind the camera).
     """
-    M = np.asarray(P2, dtype=np.float64) @ np.asarray(Tr, dtype=np.float64)  # (3, 4) LiDAR -> pixels
     if isinstance(points, torch.Tensor):
-        M = torch.as_tensor(M, dtype=points.dtype, device=points.device)
-    homog = points @ M[:, :3].T + M[:, 3]  # (N, 3)
-    depth = homog[:, 2]
+        P2 = torch.as_tensor(P2, dtype=points.dtype, device=points.device)
+        Tr = torch.as_tensor(Tr, dtype=points.dtype, device=points.device)
+    else:
+        P2, Tr = np.asarray(P2, dtype=np.float64), np.asarray(Tr, dtype=np.float64)
+    M = (P2 @ Tr)[..., None, :, :]  # (..., 1, 3, 4) LiDAR -> pixels
+    homog = (M[..., :3] @ points[..., None])[..., 0] + M[..., 3]  # (..., N, 3)
+    depth = homog[..., 2]
     safe = depth + (depth == 0) * 1e-9  # keep the division finite; such points are no hits
-    uv = homog[:, :2] / safe[:, None]  # (N, 2)
+    uv = homog[..., :2] / safe[..., None]  # (..., N, 2)
     return uv, depth
 
 
@@ -195,15 +201,15 @@ def image_hits(uv, depth, image_hw):
     """Which projected points land on the image: depth > 0 and inside its H x W pixels.
 
     Args:
-        uv: (N, 2) pixel coordinates from `project_to_image`.
-        depth: (N,) camera depth in metres.
+        uv: (..., N, 2) pixel coordinates from `project_to_image`.
+        depth: (..., N) camera depth in metres.
         image_hw: (H, W) of the image in pixels.
 
     Returns:
-        bool (N,).
+        bool (..., N).
     """
     H, W = image_hw
-    u, v = uv[:, 0], uv[:, 1]
+    u, v = uv[..., 0], uv[..., 1]
     return (depth > 0) & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
 
 
@@ -214,10 +220,10 @@ def normalize_pixels(uv, image_hw):
     centre (u = i) maps to (i + 0.5) / W.
     """
     H, W = image_hw
-    x = (uv[:, 0] + 0.5) / W
-    y = (uv[:, 1] + 0.5) / H
+    x = (uv[..., 0] + 0.5) / W
+    y = (uv[..., 1] + 0.5) / H
     lib = torch if isinstance(uv, torch.Tensor) else np
-    return lib.stack([x, y], -1)  # (N, 2)
+    return lib.stack([x, y], -1)  # (..., N, 2)
 
 
 def lidar_poses(poses, Tr):

@@ -1,0 +1,519 @@
+"""Deformable attention: cross-attention to the images and 3D self-attention over the
+voxels (paper §3.4, Eq. 3, 4, 5).
+
+Eq. 3, the general deformable attention of one head at a reference point p::
+
+    DA(q, p, F) = Σ_s A_s W_s F(p + δp_s)
+
+The offsets δp_s and the weights A_s are predicted from the query q by two linear layers,
+A_s is a softmax over the sampled points, W_s F is a value projection of the features,
+and F(·) reads the features by bilinear (2D) or trilinear (3D) interpolation. With M
+heads, each head does this on its own D = d / M channels and the heads are concatenated.
+
+- Eq. 4, `DeformableCrossAttention`: a proposal query attends to the image features
+  around the projections of its voxel centre, one per frame, and the results are
+  averaged over the frames whose image the centre falls in (the hit views V_t).
+- Eq. 5, `DeformableSelfAttention3D`: every voxel attends to the voxel volume around its
+  own centre with 3D offsets and trilinear sampling.
+- `CrossAttentionLayer`, `SelfAttentionLayer`: either attention + residual + LayerNorm +
+  feed-forward + LayerNorm (post-norm), the layers that stage 2 stacks.
+
+Conventions used throughout:
+
+- Sampling locations are normalised: 0 and 1 are the outer edges of a map, so the centre
+  of pixel (or voxel) i of a map n wide is at (i + 0.5) / n (`align_corners=False`, the
+  convention of Deformable DETR's reference op). Outside the map the features are zero.
+- Learned offsets are in pixels (voxels) of the map they sample and are divided by the
+  map's size before being added to the normalised reference point.
+- Output channel m·D + c is channel c of head m (heads concatenated).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from voxformer_edu import geometry
+
+# ----------------------------------------------------------------------------------------
+# Eq. 3: the core op, for many queries, heads, levels and points at once
+
+
+def _check_core(value, spatial_shapes, sampling_locations, attention_weights, dims):
+    """Shape checks shared by the 2D and 3D core ops (dims = 2 or 3)."""
+    axes = "(H, W)" if dims == 2 else "(X, Y, Z)"
+    if value.dim() != 4:
+        raise ValueError(f"value must be (N, S, M, D), got shape {tuple(value.shape)}")
+    if spatial_shapes.dim() != 2 or spatial_shapes.shape[1] != dims or spatial_shapes.is_floating_point():
+        raise ValueError(
+            f"spatial_shapes must be an integer tensor (L, {dims}) of {axes}, "
+            f"got {spatial_shapes.dtype} {tuple(spatial_shapes.shape)}"
+        )
+    N, S, M, _ = value.shape
+    L = spatial_shapes.shape[0]
+    loc = sampling_locations.shape
+    if len(loc) != 6 or loc[0] != N or loc[2] != M or loc[3] != L or loc[5] != dims:
+        raise ValueError(f"sampling_locations must be (N={N}, Lq, M={M}, L={L}, P, {dims}), got {tuple(loc)}")
+    if attention_weights.shape != loc[:-1]:
+        raise ValueError(f"attention_weights must be {tuple(loc[:-1])} (N, Lq, M, L, P), got {tuple(attention_weights.shape)}")
+    n_cells = int(spatial_shapes.prod(1).sum())
+    if n_cells != S:
+        raise ValueError(f"value has S={S} rows but spatial_shapes {spatial_shapes.tolist()} hold {n_cells} cells")
+
+
+def _weighted_sum(samples, attention_weights):
+    """Σ over levels and points of A · sample, heads concatenated.
+
+    samples: list of L tensors (N·M, D, Lq, P); attention_weights: (N, Lq, M, L, P).
+    """
+    N, Lq, M, L, P = attention_weights.shape
+    D = samples[0].shape[1]
+    samples = torch.stack(samples, dim=3)  # (N·M, D, Lq, L, P)
+    weights = attention_weights.permute(0, 2, 1, 3, 4).reshape(N * M, 1, Lq, L, P)  # (N·M, 1, Lq, L, P)
+    out = (samples * weights).sum(dim=(3, 4))  # (N·M, D, Lq)
+    return out.view(N, M * D, Lq).transpose(1, 2).contiguous()  # (N, Lq, M·D)
+
+
+def deformable_attention_core(
+    value: Tensor, spatial_shapes: Tensor, sampling_locations: Tensor, attention_weights: Tensor
+) -> Tensor:
+    """Eq. 3 on 2D feature maps: bilinear samples, weighted sum over levels and points.
+
+    Args:
+        value: Tensor of shape (N, S, M, D) giving the projected values (W_s F of Eq. 3)
+            of M heads with D channels each. The L feature maps are each flattened
+            row-major (index = row·W_l + col) and concatenated, S = Σ_l H_l·W_l.
+        spatial_shapes: integer Tensor of shape (L, 2) giving (H_l, W_l) of every level,
+            in the order the levels are concatenated in `value`.
+        sampling_locations: Tensor of shape (N, Lq, M, L, P, 2) giving the points
+            p + δp_s as normalised (x, y): x along the width, y along the height, 0 and 1
+            the outer edges of the map, pixel (col, row) centred at
+            ((col + 0.5) / W_l, (row + 0.5) / H_l). Any value is allowed; the map is zero
+            outside [0, 1].
+        attention_weights: Tensor of shape (N, Lq, M, L, P) giving A_s, used as given
+            (callers normalise them with a softmax).
+
+    Returns:
+        Tensor of shape (N, Lq, M·D): Σ_{l, p} A · F_l(location) per head, bilinear with
+        zero padding, heads concatenated. Differentiable in all three tensor inputs.
+    """
+    _check_core(value, spatial_shapes, sampling_locations, attention_weights, dims=2)
+    N, S, M, D = value.shape
+    _, Lq, _, L, P, _ = sampling_locations.shape
+    shapes = [(int(h), int(w)) for h, w in spatial_shapes.tolist()]
+    per_level = value.split([h * w for h, w in shapes], dim=1)
+    grids = 2 * sampling_locations - 1  # [0, 1] -> grid_sample's [-1, 1]
+    samples = []
+    for level, (H, W) in enumerate(shapes):
+        v = per_level[level].permute(0, 2, 3, 1).reshape(N * M, D, H, W)  # (N·M, D, H, W)
+        g = grids[:, :, :, level].permute(0, 2, 1, 3, 4).reshape(N * M, Lq, P, 2)  # (N·M, Lq, P, 2)
+        samples.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False))  # (N·M, D, Lq, P)
+    return _weighted_sum(samples, attention_weights)
+
+
+def deformable_attention_core_3d(
+    value: Tensor, spatial_shapes: Tensor, sampling_locations: Tensor, attention_weights: Tensor
+) -> Tensor:
+    """Eq. 3 on voxel volumes: trilinear samples, weighted sum over levels and points.
+
+    Args:
+        value: Tensor of shape (N, S, M, D) giving the projected values of M heads with D
+            channels each. The L volumes are each flattened x-major
+            (index = x·Y_l·Z_l + y·Z_l + z, z fastest) and concatenated,
+            S = Σ_l X_l·Y_l·Z_l.
+        spatial_shapes: integer Tensor of shape (L, 3) giving (X_l, Y_l, Z_l) of every
+            level, in the order the levels are concatenated in `value`.
+        sampling_locations: Tensor of shape (N, Lq, M, L, P, 3) giving the points as
+            normalised (x, y, z): 0 and 1 the outer faces of the volume, voxel (i, j, k)
+            centred at ((i + 0.5) / X_l, (j + 0.5) / Y_l, (k + 0.5) / Z_l). The volume is
+            zero outside [0, 1]^3.
+        attention_weights: Tensor of shape (N, Lq, M, L, P) giving A_s, used as given.
+
+    Returns:
+        Tensor of shape (N, Lq, M·D): Σ_{l, p} A · F_l(location) per head, trilinear with
+        zero padding, heads concatenated. Differentiable in all three tensor inputs.
+    """
+    _check_core(value, spatial_shapes, sampling_locations, attention_weights, dims=3)
+    N, S, M, D = value.shape
+    _, Lq, _, L, P, _ = sampling_locations.shape
+    shapes = [(int(x), int(y), int(z)) for x, y, z in spatial_shapes.tolist()]
+    per_level = value.split([x * y * z for x, y, z in shapes], dim=1)
+    # grid_sample on a (N, C, D_in, H_in, W_in) volume reads its grid's last axis as
+    # (W_in, H_in, D_in). Our volume is (X, Y, Z), so the grid must be given as (z, y, x).
+    grids = (2 * sampling_locations - 1).flip(-1)  # (N, Lq, M, L, P, 3) as (z, y, x) in [-1, 1]
+    samples = []
+    for level, (X, Y, Z) in enumerate(shapes):
+        v = per_level[level].permute(0, 2, 3, 1).reshape(N * M, D, X, Y, Z)  # (N·M, D, X, Y, Z)
+        g = grids[:, :, :, level].permute(0, 2, 1, 3, 4).reshape(N * M, Lq, P, 1, 3)  # (N·M, Lq, P, 1, 3)
+        s = F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)  # (N·M, D, Lq, P, 1), trilinear
+        samples.append(s.squeeze(-1))  # (N·M, D, Lq, P)
+    return _weighted_sum(samples, attention_weights)
+
+
+# ----------------------------------------------------------------------------------------
+# Eq. 4: deformable cross-attention over the hit views
+
+
+def project_reference_points(
+    points: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor, image_hw: tuple[int, int]
+) -> tuple[Tensor, Tensor]:
+    """P(p, t) of Eq. 4: each voxel centre projected into every frame, and whether it hits.
+
+    Projection uses the full P2 (its 4th column, camera 2's offset from camera 0,
+    included); see `geometry.project_to_image`.
+
+    Args:
+        points: Tensor of shape (B, Np, 3) giving 3D points (voxel centres) in the
+            current frame's LiDAR coordinates, metres.
+        P2: Tensor of shape (B, 3, 4) giving camera 2's projection matrix (pixels).
+        Tr: Tensor of shape (B, 4, 4) giving the LiDAR -> camera-0 transform.
+        lidar_to_frame: Tensor of shape (B, T, 4, 4) giving, per frame t, the transform
+            from the current LiDAR frame to frame t's LiDAR frame (identity for the
+            current frame itself).
+        image_hw: (H, W) of the images in pixels.
+
+    Returns:
+        reference: Tensor of shape (B, T, Np, 2) giving the reference points as
+            normalised image coordinates (x, y) (see `geometry.normalize_pixels`); in
+            [0, 1] where `hit`, meaningless elsewhere.
+        hit: bool Tensor of shape (B, T, Np): depth > 0 and inside the image.
+    """
+    B, Np, _ = points.shape
+    T = lidar_to_frame.shape[1]
+    if points.shape[-1] != 3 or P2.shape != (B, 3, 4) or Tr.shape != (B, 4, 4) or lidar_to_frame.shape != (B, T, 4, 4):
+        raise ValueError(
+            f"expected points (B, Np, 3), P2 (B, 3, 4), Tr (B, 4, 4), lidar_to_frame (B, T, 4, 4); got "
+            f"{tuple(points.shape)}, {tuple(P2.shape)}, {tuple(Tr.shape)}, {tuple(lidar_to_frame.shape)}"
+        )
+    reference, hit = [], []
+    for b in range(B):
+        P2_b, Tr_b = P2[b].detach().cpu(), Tr[b].detach().cpu()  # project_to_image builds P2·Tr in numpy
+        for t in range(T):
+            in_frame = geometry.transform_points(lidar_to_frame[b, t].to(points.dtype), points[b])  # (Np, 3)
+            uv, depth = geometry.project_to_image(in_frame, P2_b, Tr_b)  # (Np, 2), (Np,)
+            hit.append(geometry.image_hits(uv, depth, image_hw))
+            reference.append(geometry.normalize_pixels(uv, image_hw))
+    reference = torch.stack(reference).view(B, T, Np, 2)  # (B, T, Np, 2)
+    hit = torch.stack(hit).view(B, T, Np)  # (B, T, Np)
+    return reference, hit
+
+
+def _ring_offsets(heads: int, levels: int, points: int) -> Tensor:
+    """(heads, levels, points, 2) offsets: head h at angle 2πh/heads, point i at radius i + 1."""
+    angle = 2 * math.pi * torch.arange(heads, dtype=torch.float64) / heads  # (M,)
+    direction = torch.stack([angle.cos(), angle.sin()], -1)  # (M, 2) as (x, y)
+    radius = torch.arange(1, points + 1, dtype=torch.float64)  # (P,)
+    ring = direction[:, None, :] * radius[None, :, None]  # (M, P, 2)
+    return ring[:, None].expand(heads, levels, points, 2).float()  # (M, L, P, 2)
+
+
+class DeformableCrossAttention(nn.Module):
+    """Eq. 4: DCA(q_p, F^2D) = 1/|V_t| Σ_{t ∈ V_t} DA(q_p, P(p, t), F^2D_t).
+
+    Every proposal query is projected into each of the T frames; in each frame it samples
+    M heads × L levels × P points around its reference point with Eq. 3, and the results
+    are averaged over the frames it hits. Offsets are learned in pixels of the level's
+    feature map and start on a ring (head h at angle 2πh/M, point i at radius i + 1
+    feature-map pixels, the same on every level); attention weights start uniform over
+    the L·P samples of a head.
+
+    All T frames are sampled for every query and the misses are dropped afterwards: simple
+    and fully batched, at the cost of sampling the missed views too.
+    """
+
+    def __init__(self, d: int = 128, heads: int = 8, levels: int = 1, points: int = 8):
+        super().__init__()
+        if d % heads:
+            raise ValueError(f"d={d} must be divisible by heads={heads}")
+        self.d, self.heads, self.levels, self.points = d, heads, levels, points
+        self.sampling_offsets = nn.Linear(d, heads * levels * points * 2)  # δp, feature-map pixels
+        self.attention_weights = nn.Linear(d, heads * levels * points)  # A before the softmax
+        self.value_proj = nn.Linear(d, d)  # W_s
+        self.output_proj = nn.Linear(d, d)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.zeros_(self.sampling_offsets.weight)
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(_ring_offsets(self.heads, self.levels, self.points).flatten())  # (M·L·P·2,)
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+        for proj in (self.value_proj, self.output_proj):
+            nn.init.xavier_uniform_(proj.weight)
+            nn.init.zeros_(proj.bias)
+
+    def forward(
+        self,
+        query: Tensor,
+        query_pos: Tensor | None,
+        reference_points: Tensor,
+        features: Sequence[Tensor],
+        P2: Tensor,
+        Tr: Tensor,
+        lidar_to_frame: Tensor,
+        image_hw: tuple[int, int],
+        mask: Tensor | None = None,
+    ) -> Tensor:
+        """Attend from the proposals to the images of all frames.
+
+        Args:
+            query: Tensor of shape (B, Np, d) giving the proposal queries q_p; samples
+                with fewer proposals are padded to Np (see `mask`).
+            query_pos: Tensor of shape (B, Np, d) giving their positional embedding, added
+                to the query where offsets and weights are predicted (not to the values);
+                None for none.
+            reference_points: Tensor of shape (B, Np, 3) giving each proposal's voxel centre
+                in the current LiDAR frame, metres.
+            features: sequence of L Tensors of shape (B, T, d, H_l, W_l) giving the image
+                features of the T frames (the order of `lidar_to_frame`), one per level;
+                each map is taken to cover the whole H × W image.
+            P2, Tr, lidar_to_frame, image_hw: camera and frame transforms, as in
+                `project_reference_points`.
+            mask: bool Tensor of shape (B, Np), True for real proposals and False for
+                padding; None means all are real.
+
+        Returns:
+            Tensor of shape (B, Np, d) giving the update DCA(q_p, F^2D): the output
+            projection of the mean of Eq. 3 over the hit views. It is exactly 0 for a
+            proposal that no frame sees and for padded rows. The residual is not
+            included: the caller adds it, so an unseen proposal keeps its query.
+        """
+        B, Np, d = query.shape
+        T = lidar_to_frame.shape[1]
+        M, L, P = self.heads, self.levels, self.points
+        if d != self.d or len(features) != L:
+            raise ValueError(
+                f"expected query (B, Np, {self.d}) and {L} feature levels, got {tuple(query.shape)} and {len(features)}"
+            )
+        for f in features:
+            if f.dim() != 5 or f.shape[:3] != (B, T, d):
+                raise ValueError(f"every feature level must be (B={B}, T={T}, d={d}, H_l, W_l), got {tuple(f.shape)}")
+        if mask is not None and mask.shape != (B, Np):
+            raise ValueError(f"mask must be (B, Np) = ({B}, {Np}), got {tuple(mask.shape)}")
+
+        # 1. Reference points P(p, t) in every frame; a view counts if the point hits it.
+        reference, hit = project_reference_points(reference_points, P2, Tr, lidar_to_frame, image_hw)  # (B, T, Np, 2), (B, T, Np)
+        if mask is not None:
+            hit = hit & mask[:, None, :]  # padding hits nothing
+        reference = torch.where(hit[..., None], reference.to(query.dtype), 0.5)  # park the misses mid-image; step 5 drops them
+
+        # 2. Offsets from the query, in pixels of each level, normalised by its size.
+        q = query if query_pos is None else query + query_pos
+        shapes = torch.tensor([tuple(f.shape[-2:]) for f in features], device=query.device)  # (L, 2) as (H, W)
+        level_wh = shapes.flip(1).to(query.dtype)  # (L, 2) as (W, H)
+        offsets = self.sampling_offsets(q).view(B, 1, Np, M, L, P, 2)  # (B, 1, Np, M, L, P, 2)
+        locations = reference[:, :, :, None, None, None, :] + offsets / level_wh[:, None, :]  # (B, T, Np, M, L, P, 2)
+
+        # 3. Attention weights: softmax over the L·P samples of each head.
+        weights = self.attention_weights(q).view(B, Np, M, L * P).softmax(-1)  # (B, Np, M, L·P)
+        weights = weights.view(B, 1, Np, M, L, P).expand(B, T, Np, M, L, P)  # (B, T, Np, M, L, P)
+
+        # 4. Values of every frame, then Eq. 3 in all frames at once.
+        value = torch.cat([f.flatten(3) for f in features], dim=3)  # (B, T, d, S)
+        value = self.value_proj(value.transpose(2, 3))  # (B, T, S, d)
+        value = value.reshape(B * T, -1, M, d // M)  # (B·T, S, M, D)
+        sampled = deformable_attention_core(
+            value,
+            shapes,
+            locations.reshape(B * T, Np, M, L, P, 2),  # (B·T, Np, M, L, P, 2)
+            weights.reshape(B * T, Np, M, L, P),  # (B·T, Np, M, L, P)
+        )  # (B·T, Np, d)
+        sampled = sampled.view(B, T, Np, d)  # (B, T, Np, d)
+
+        # 5. Eq. 4: mean over the hit views V_t only.
+        n_views = hit.sum(1)  # (B, Np)
+        summed = torch.where(hit[..., None], sampled, 0.0).sum(1)  # (B, Np, d)
+        mean = summed / n_views.clamp(min=1)[..., None].to(summed.dtype)  # (B, Np, d)
+
+        # 6. Output projection; a proposal seen by no frame (or padding) gets no update.
+        return torch.where((n_views > 0)[..., None], self.output_proj(mean), 0.0)
+
+
+# ----------------------------------------------------------------------------------------
+# Eq. 5: 3D deformable self-attention over the voxel grid
+
+
+def _sphere_offsets(heads: int, points: int) -> Tensor:
+    """(heads, points, 3) offsets: head h along the h-th of `heads` directions spread evenly
+    over the unit sphere (Fibonacci lattice), point i at distance i + 1 along it."""
+    h = torch.arange(heads, dtype=torch.float64)
+    z = 1 - (2 * h + 1) / heads  # (M,) evenly spaced heights in (-1, 1)
+    r = (1 - z**2).sqrt()
+    phi = h * math.pi * (3 - math.sqrt(5))  # golden-angle steps around the vertical
+    direction = torch.stack([r * phi.cos(), r * phi.sin(), z], -1)  # (M, 3) unit vectors (x, y, z)
+    radius = torch.arange(1, points + 1, dtype=torch.float64)  # (P,)
+    return (direction[:, None, :] * radius[None, :, None]).float()  # (M, P, 3)
+
+
+class DeformableSelfAttention3D(nn.Module):
+    """Eq. 5: DSA(F^3D, F^3D) = DA(f, p, F^3D), with 3D reference points, 3D offsets and
+    trilinear sampling of the voxel volume.
+
+    The reference point of a voxel is its own centre in normalised grid coordinates,
+    ((i + 0.5)/X, (j + 0.5)/Y, (k + 0.5)/Z). Offsets are learned in voxels and divided by
+    the grid size. At initialisation head h looks along the h-th of M directions spread
+    evenly over the sphere (a Fibonacci lattice; with M = 8 a mix of up, down and
+    sideways directions) and point i sits i + 1 voxels along it; attention weights start
+    uniform over the P points.
+
+    The VoxFormer release runs its "self-attention" on the 128·128·16 voxels reshaped into
+    a flat 512 × 512 image with 2D offsets, which is not geometrically 3D (neighbours in
+    that image are not neighbours in space). Ours is truly 3D.
+    """
+
+    def __init__(self, d: int = 128, heads: int = 8, points: int = 8):
+        super().__init__()
+        if d % heads:
+            raise ValueError(f"d={d} must be divisible by heads={heads}")
+        self.d, self.heads, self.points = d, heads, points
+        self.sampling_offsets = nn.Linear(d, heads * points * 3)  # δp, voxels
+        self.attention_weights = nn.Linear(d, heads * points)  # A before the softmax
+        self.value_proj = nn.Linear(d, d)  # W_s
+        self.output_proj = nn.Linear(d, d)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.zeros_(self.sampling_offsets.weight)
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(_sphere_offsets(self.heads, self.points).flatten())  # (M·P·3,)
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+        for proj in (self.value_proj, self.output_proj):
+            nn.init.xavier_uniform_(proj.weight)
+            nn.init.zeros_(proj.bias)
+
+    def forward(self, x: Tensor, pos: Tensor | None, grid_shape: tuple[int, int, int]) -> Tensor:
+        """Let every voxel attend to the volume around itself.
+
+        Args:
+            x: Tensor of shape (B, X·Y·Z, d) giving the voxel features F^3D (updated
+                proposals and mask tokens), flattened x-major (index = x·Y·Z + y·Z + z).
+            pos: Tensor of shape (B, X·Y·Z, d) (or (1, X·Y·Z, d), shared) giving the
+                positional embedding, added where offsets and weights are predicted (not
+                to the values); None for none.
+            grid_shape: (X, Y, Z) of the voxel grid.
+
+        Returns:
+            Tensor of shape (B, X·Y·Z, d) giving the update DSA (residual not included).
+        """
+        B, N, d = x.shape
+        X, Y, Z = grid_shape
+        M, P = self.heads, self.points
+        if d != self.d or N != X * Y * Z:
+            raise ValueError(
+                f"x must be (B, X·Y·Z, d) = (B, {X * Y * Z}, {self.d}) for grid {tuple(grid_shape)}, got {tuple(x.shape)}"
+            )
+
+        # 1. Reference points: every voxel's own centre, normalised, in x's x-major order.
+        size = torch.tensor([X, Y, Z], dtype=x.dtype, device=x.device)  # (3,)
+        centres = geometry.voxel_centers(grid_shape, voxel_size=1.0, origin=(0.0, 0.0, 0.0))  # (X, Y, Z, 3), i + 0.5
+        reference = torch.as_tensor(centres, dtype=x.dtype, device=x.device).view(N, 3) / size  # (N, 3)
+
+        # 2. 3D offsets from the query, in voxels, normalised by the grid size.
+        q = x if pos is None else x + pos
+        offsets = self.sampling_offsets(q).view(B, N, M, 1, P, 3)  # (B, N, M, 1, P, 3)
+        locations = reference[None, :, None, None, None, :] + offsets / size  # (B, N, M, 1, P, 3)
+
+        # 3. Attention weights: softmax over the P points of each head.
+        weights = self.attention_weights(q).view(B, N, M, P).softmax(-1)  # (B, N, M, P)
+        weights = weights.view(B, N, M, 1, P)  # (B, N, M, 1, P)
+
+        # 4. Values, then Eq. 3 with trilinear sampling of the volume.
+        value = self.value_proj(x).view(B, N, M, d // M)  # (B, N, M, D)
+        shapes = torch.tensor([[X, Y, Z]], device=x.device)  # (1, 3)
+        out = deformable_attention_core_3d(value, shapes, locations, weights)  # (B, N, d)
+
+        # 5. Output projection.
+        return self.output_proj(out)
+
+
+# ----------------------------------------------------------------------------------------
+# The stage-2 layers: attention, residual, norm, feed-forward, norm (post-norm)
+
+
+class FeedForward(nn.Module):
+    """The position-wise MLP of a transformer layer: d -> ffn_dim -> d, ReLU, dropout."""
+
+    def __init__(self, d: int = 128, ffn_dim: int = 256, dropout: float = 0.1):
+        super().__init__()
+        self.fc1 = nn.Linear(d, ffn_dim)
+        self.fc2 = nn.Linear(ffn_dim, d)
+        self.dropout = nn.Dropout(dropout)
+        for fc in (self.fc1, self.fc2):
+            nn.init.xavier_uniform_(fc.weight)
+            nn.init.zeros_(fc.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.dropout(self.fc2(self.dropout(F.relu(self.fc1(x)))))
+
+
+def _layer_norm(d: int) -> nn.LayerNorm:
+    norm = nn.LayerNorm(d)
+    nn.init.ones_(norm.weight)
+    nn.init.zeros_(norm.bias)
+    return norm
+
+
+class CrossAttentionLayer(nn.Module):
+    """One stage-2 cross-attention layer (Eq. 4), post-norm:
+    x = LN(q + DCA(q)); out = LN(x + FFN(x))."""
+
+    def __init__(self, d: int = 128, heads: int = 8, levels: int = 1, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1):
+        super().__init__()
+        self.attn = DeformableCrossAttention(d, heads, levels, points)
+        self.dropout = nn.Dropout(dropout)
+        self.norm1 = _layer_norm(d)
+        self.ffn = FeedForward(d, ffn_dim, dropout)
+        self.norm2 = _layer_norm(d)
+
+    def forward(
+        self,
+        query: Tensor,
+        query_pos: Tensor | None,
+        reference_points: Tensor,
+        features: Sequence[Tensor],
+        P2: Tensor,
+        Tr: Tensor,
+        lidar_to_frame: Tensor,
+        image_hw: tuple[int, int],
+        mask: Tensor | None = None,
+    ) -> Tensor:
+        """Arguments as in `DeformableCrossAttention.forward`.
+
+        Returns:
+            Tensor of shape (B, Np, d) giving the refined proposals; padded rows are 0.
+        """
+        # 1. Cross-attention to the hit views, residual, norm.
+        update = self.attn(query, query_pos, reference_points, features, P2, Tr, lidar_to_frame, image_hw, mask)
+        x = self.norm1(query + self.dropout(update))
+        # 2. Feed-forward, residual, norm.
+        x = self.norm2(x + self.ffn(x))
+        return x if mask is None else torch.where(mask[..., None], x, 0.0)
+
+
+class SelfAttentionLayer(nn.Module):
+    """One stage-2 3D self-attention layer (Eq. 5), post-norm:
+    x = LN(f + DSA(f)); out = LN(x + FFN(x))."""
+
+    def __init__(self, d: int = 128, heads: int = 8, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1):
+        super().__init__()
+        self.attn = DeformableSelfAttention3D(d, heads, points)
+        self.dropout = nn.Dropout(dropout)
+        self.norm1 = _layer_norm(d)
+        self.ffn = FeedForward(d, ffn_dim, dropout)
+        self.norm2 = _layer_norm(d)
+
+    def forward(self, x: Tensor, pos: Tensor | None, grid_shape: tuple[int, int, int]) -> Tensor:
+        """Arguments as in `DeformableSelfAttention3D.forward`.
+
+        Returns:
+            Tensor of shape (B, X·Y·Z, d) giving the refined voxel features.
+        """
+        # 1. 3D self-attention, residual, norm.
+        x = self.norm1(x + self.dropout(self.attn(x, pos, grid_shape)))
+        # 2. Feed-forward, residual, norm.
+        return self.norm2(x + self.ffn(x))
