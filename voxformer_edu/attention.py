@@ -189,16 +189,11 @@ def project_reference_points(
             f"expected points (B, Np, 3), P2 (B, 3, 4), Tr (B, 4, 4), lidar_to_frame (B, T, 4, 4); got "
             f"{tuple(points.shape)}, {tuple(P2.shape)}, {tuple(Tr.shape)}, {tuple(lidar_to_frame.shape)}"
         )
-    reference, hit = [], []
-    for b in range(B):
-        P2_b, Tr_b = P2[b].detach().cpu(), Tr[b].detach().cpu()  # project_to_image builds P2·Tr in numpy
-        for t in range(T):
-            in_frame = geometry.transform_points(lidar_to_frame[b, t].to(points.dtype), points[b])  # (Np, 3)
-            uv, depth = geometry.project_to_image(in_frame, P2_b, Tr_b)  # (Np, 2), (Np,)
-            hit.append(geometry.image_hits(uv, depth, image_hw))
-            reference.append(geometry.normalize_pixels(uv, image_hw))
-    reference = torch.stack(reference).view(B, T, Np, 2)  # (B, T, Np, 2)
-    hit = torch.stack(hit).view(B, T, Np)  # (B, T, Np)
+    lidar_to_frame = lidar_to_frame.to(points.dtype)
+    in_frame = points[:, None] @ lidar_to_frame[..., :3, :3].transpose(-1, -2) + lidar_to_frame[..., None, :3, 3]  # (B, T, Np, 3)
+    uv, depth = geometry.project_to_image(in_frame, P2[:, None], Tr[:, None])  # (B, T, Np, 2), (B, T, Np)
+    hit = geometry.image_hits(uv, depth, image_hw)  # (B, T, Np)
+    reference = geometry.normalize_pixels(uv, image_hw)  # (B, T, Np, 2)
     return reference, hit
 
 
