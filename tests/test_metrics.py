@@ -203,11 +203,24 @@ def test_crop_to_range_indices(range_m, size, y_start):
 
 
 def test_crop_to_range_errors():
-    with pytest.raises(ValueError, match=r"grid has shape \(128, 128, 16\)"):
-        crop_to_range(np.zeros((128, 128, 16)), 51.2)
+    with pytest.raises(ValueError, match=r"grid has shape \(128, 128, 32\)"):
+        crop_to_range(np.zeros((128, 128, 32)), 51.2)
+    with pytest.raises(ValueError, match=r"grid has shape \(30,\)"):
+        crop_to_range(np.zeros(30), 51.2)
     with pytest.raises(ValueError, match="unknown range 10"):
         crop_to_range(np.zeros(kitti.GRID_SHAPE), 10)
     assert set(RANGES) == {12.8, 25.6, 51.2}
+
+
+def test_crop_of_the_query_grid_is_the_same_volume():
+    # the 1:2 grid cropped to a range covers the voxels that the 1:1 crop covers
+    coarse = np.arange(128 * 128 * 16).reshape(128, 128, 16)
+    fine = coarse.repeat(2, 0).repeat(2, 1).repeat(2, 2)
+    for range_m in RANGES:
+        np.testing.assert_array_equal(
+            crop_to_range(coarse, range_m).repeat(2, 0).repeat(2, 1).repeat(2, 2), crop_to_range(fine, range_m)
+        )
+    assert crop_to_range(coarse, 12.8).shape == (32, 32, 16)
 
 
 def test_range_metrics_equal_cropped_ssc_metrics():

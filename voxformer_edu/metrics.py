@@ -56,27 +56,32 @@ def _as_class_ids(x, name: str) -> np.ndarray:
 
 
 def crop_to_range(grid, range_m):
-    """Keep the part of a full-size grid that lies within one evaluation range.
+    """Keep the part of a grid that lies within one evaluation range.
 
     Args:
-        grid: array/tensor of shape (..., 256, 256, 32) giving any per-voxel values on the
-            SemanticKITTI grid, indexed [x, y, z] (x forward, y left).
+        grid: array/tensor of shape (..., X, Y, Z) giving any per-voxel values on a grid
+            spanning the SSC volume, indexed [x, y, z] (x forward, y left): the benchmark's
+            256 x 256 x 32 (the indices of `RANGES`) or a coarser copy such as the
+            128 x 128 x 16 query grid, where every index is scaled by X / 256.
         range_m: 12.8, 25.6 or 51.2 (metres ahead of the car; a key of `RANGES`).
 
     Returns:
-        array/tensor of shape (..., R, R, 32) with R = range_m / 0.2 voxels: the view
-        grid[..., x0:x1, y0:y1, :] (not a copy).
+        array/tensor grid[..., x0:x1, y0:y1, :], a view (not a copy): for 256 x 256 x 32
+        of shape (..., R, R, 32) with R = range_m / 0.2.
     """
-    if tuple(grid.shape[-3:]) != kitti.GRID_SHAPE:
+    X, Y, Z = tuple(grid.shape[-3:]) if len(grid.shape) >= 3 else (0, 0, 0)
+    GX, GY, GZ = kitti.GRID_SHAPE
+    if not (X and GX % X == 0 and X * GY == Y * GX and X * GZ == Z * GX):
         raise ValueError(
-            f"crop_to_range: grid has shape {tuple(grid.shape)}, expected (..., "
-            f"{kitti.GRID_SHAPE[0]}, {kitti.GRID_SHAPE[1]}, {kitti.GRID_SHAPE[2]}) (the full SSC grid)"
+            f"crop_to_range: grid has shape {tuple(grid.shape)}, expected (..., {GX}, {GY}, {GZ}) (the full "
+            f"SSC grid) or a coarser copy of it such as (..., {GX // 2}, {GY // 2}, {GZ // 2})"
         )
     try:
         (x0, x1), (y0, y1) = RANGES[float(range_m)]
     except (KeyError, ValueError, TypeError):
         raise ValueError(f"crop_to_range: unknown range {range_m!r}, expected one of {list(RANGES)}") from None
-    return grid[..., x0:x1, y0:y1, :]
+    f = GX // X  # benchmark voxels per voxel of this grid along each axis
+    return grid[..., x0 // f : x1 // f, y0 // f : y1 // f, :]
 
 
 class SSCMetrics:
@@ -177,7 +182,7 @@ class SSCMetrics:
 
 
 class RangeMetrics:
-    """One `SSCMetrics` per evaluation range, fed from full-size grids.
+    """One `SSCMetrics` per evaluation range, fed whole grids (see `crop_to_range`).
 
     Args:
         ranges: keys of `RANGES` to score, e.g. (12.8, 25.6, 51.2).
@@ -197,11 +202,11 @@ class RangeMetrics:
             metrics.reset()
 
     def add_batch(self, pred, target) -> None:
-        """Count full-size grids into every range.
+        """Count whole grids into every range.
 
         Args:
-            pred: integer array/tensor of shape (256, 256, 32) or (B, 256, 256, 32) giving
-                predicted train ids 0..19.
+            pred: integer array/tensor of shape (256, 256, 32) or (B, 256, 256, 32) (or a
+                coarser copy of the grid, e.g. 128 x 128 x 16) giving predicted train ids 0..19.
             target: integer array/tensor of the same shape giving target train ids 0..19
                 or 255 (not evaluated).
         """
