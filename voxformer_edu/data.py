@@ -29,13 +29,15 @@ class SemanticKittiSSC(Dataset):
             must be 0 (the current frame). `OFFSETS_S` or `OFFSETS_T`.
         depth_dir: folder under each sequence holding one float32 `.npy` depth map per
             frame (metres), or None to read no depth.
+        images: read the images (stage 1 needs only depth and targets).
         right: also read image_3 of the current frame.
         targets: read the voxel ground truth (False for a split without labels: then
             every 5th frame of image_2 is an item).
 
     Each item is a dict of numpy arrays (the default collate turns them into tensors):
         "sequence" str, "frame" int,
-        "images": uint8 (T, 370, 1220, 3) RGB, T = len(frame_offsets), current first;
+        "images": uint8 (T, 370, 1220, 3) RGB, T = len(frame_offsets), current first
+            (when `images`);
         "frames": int64 (T,) the frame index of each image;
         "lidar_to_frame": float64 (T, 4, 4): current LiDAR frame -> LiDAR frame of image t
             (identity for t = 0), from poses.txt;
@@ -52,6 +54,7 @@ class SemanticKittiSSC(Dataset):
         sequences,
         frame_offsets=OFFSETS_S,
         depth_dir: str | None = "depth",
+        images: bool = True,
         right: bool = False,
         targets: bool = True,
     ):
@@ -61,7 +64,7 @@ class SemanticKittiSSC(Dataset):
         if not (self.root / "sequences").is_dir():
             raise FileNotFoundError(f"{self.root}: no sequences/ folder (is this a SemanticKITTI root?)")
         self.frame_offsets = tuple(int(o) for o in frame_offsets)
-        self.depth_dir, self.right, self.targets = depth_dir, right, targets
+        self.depth_dir, self.images, self.right, self.targets = depth_dir, images, right, targets
         self.items: list[tuple[str, int]] = []
         self.calib: dict[str, dict] = {}
         self.poses: dict[str, np.ndarray] = {}
@@ -95,12 +98,13 @@ class SemanticKittiSSC(Dataset):
         item = {
             "sequence": seq,
             "frame": frame,
-            "images": np.stack([kitti.read_image(seq_dir / "image_2" / f"{kitti.frame_name(f)}.png") for f in frames]),
             "frames": frames,
             "lidar_to_frame": np.stack([geometry.relative_transform(poses, calib["Tr"], frame, int(f)) for f in frames]),
             "P2": calib["P2"],
             "Tr": calib["Tr"],
         }
+        if self.images:
+            item["images"] = np.stack([kitti.read_image(seq_dir / "image_2" / f"{kitti.frame_name(f)}.png") for f in frames])
         if self.right:
             item["image_right"] = kitti.read_image(seq_dir / "image_3" / f"{stem}.png")
         if self.depth_dir is not None:
