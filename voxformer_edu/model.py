@@ -1,0 +1,363 @@
+"""Stage 2, VoxFormer-S and VoxFormer-T: images and query proposals to per-voxel classes
+(paper §3.2 "Overall Architecture", §3.4 "Stage-2: Class-Specific Segmentation", Fig. 2).
+
+`VoxFormer.forward` follows Fig. 2 from left to right, with the paper's sizes::
+
+    images    (B, T, 370, 1220, 3) uint8   T = 1 (VoxFormer-S) or 5 (VoxFormer-T)
+    1. F^2D   (B, T, d, 24, 77)            ResNet-50 layer3 + FPN, stride 16 (`backbone`)
+    2. Q_p    (B, Np, d)                   Eq. 2: rows of the query table Q where M_out is 1
+    3. Q̂_p    (B, Np, d)                   Eq. 4: n_cross deformable cross-attention layers
+    4. F^3D   (B, h·w·z, d)                Q̂_p at their voxels, the mask token m elsewhere
+    5. F̂^3D   (B, h·w·z, d)                Eq. 5: n_self 3D deformable self-attention layers
+    6.        (B, d, 256, 256, 32)         trilinear upsampling from h x w x z = 128 x 128 x 16
+    7. logits (B, 20, 256, 256, 32)        LayerNorm over d, Linear d -> 20, per voxel
+
+with B batch, T frames, d = 128, Np proposals per sample (padded to the largest of the
+batch; `queries.Proposals` carries the mask). Each cross-attention layer projects the
+proposals' voxel centres (the 3D reference points, in the current LiDAR frame) into
+every frame with the full P2, Tr and the frame's relative pose, and averages over the
+frames that see them (the hit views). The learned positional embedding is added to the
+queries of every attention layer: to the proposals in step 3 and to all voxels, mask
+tokens included, in step 5.
+
+Stage 1's occupancy M_out (B, 128, 128, 16) picks the proposals. A preset whose query
+grid is coarser than M_out (`VoxFormerConfig.tiny`, 64 x 64 x 8) max-pools M_out to it:
+a query is proposed when any of its sub-voxels is occupied. A `queries.Proposals` can be
+passed instead of M_out, for the dense and random baselines of the paper's Table 4.
+
+Output and evaluation. The logits come out at `output_shape`: the benchmark grid
+256 x 256 x 32 for the paper, 128 x 128 x 16 for `tiny` (trained against the 1:2 target
+`target_1_2`). Scores are always computed on the benchmark grid: `VoxFormer.predict`
+returns train ids at 256 x 256 x 32 whatever the preset, through `upsample_to_benchmark`
+(nearest upsampling of the argmax; the same as the argmax of nearest-upsampled logits).
+The trilinear upsampling uses align_corners=False, which keeps every voxel centre where
+the grids put it (fine voxel i sits at coarse coordinate (i + 0.5) / 2 - 0.5); the release
+uses align_corners=True, which stretches the coarse grid by up to half a coarse voxel
+towards the edges of the volume.
+
+Parameters (`parameter_table`), paper preset: what is built and used is 43,051,924, of
+which the query table is 33,554,432 and the backbone (ResNet-50 to layer3) 8,543,296. The
+paper's 57.90 M (Table 7) also counts ResNet-50's layer4, which the release builds but
+never reads: 43,051,924 + 14,964,736 = 58,016,660, within 0.2 % of 57.90 M.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from voxformer_edu import geometry, queries
+from voxformer_edu.attention import CrossAttentionLayer, SelfAttentionLayer
+from voxformer_edu.backbone import ImageBackbone, ImageBackboneConfig, normalize_images
+from voxformer_edu.data import OFFSETS_S, OFFSETS_T
+from voxformer_edu.kitti import GRID_SHAPE, N_CLASSES, VOX_ORIGIN, VOXEL_SIZE
+from voxformer_edu.queries import QUERY_GRID, Proposals, VoxelQueries
+
+RESNET50_LAYER4_PARAMETERS = 14_964_736  # ResNet-50's layer4, counted in the paper's 57.90 M but never built here
+
+
+@dataclass
+class VoxFormerConfig:
+    """Shape of stage 2; the defaults are the paper's VoxFormer-S (`paper`)."""
+
+    backbone: ImageBackboneConfig = field(default_factory=ImageBackboneConfig.paper)  # F^2D; its out_channels must equal d
+    query_grid: tuple[int, int, int] = QUERY_GRID  # (h, w, z) voxel queries, indexed [x, y, z]
+    voxel_size: float = 0.4  # metres per query voxel edge; query_grid · voxel_size = the 51.2 x 51.2 x 6.4 m volume
+    d: int = 128  # embedding dimension of queries, image features and voxel features
+    n_cross: int = 3  # deformable cross-attention layers (Eq. 4)
+    n_self: int = 2  # 3D deformable self-attention layers (Eq. 5)
+    heads: int = 8  # attention heads M of every layer
+    points: int = 8  # sampling points P per head (and per frame in cross-attention)
+    ffn_dim: int = 256  # hidden width of every layer's feed-forward network
+    dropout: float = 0.1  # dropout on attention updates and in the feed-forward networks
+    frame_offsets: tuple[int, ...] = OFFSETS_S  # frames relative to the current one, current first (data.OFFSETS_S/_T)
+    output_shape: tuple[int, int, int] = GRID_SHAPE  # (X, Y, Z) of the logits; divides the benchmark grid 256 x 256 x 32
+    n_classes: int = N_CLASSES  # empty + 19 semantic classes
+
+    @property
+    def n_frames(self) -> int:
+        """T, the number of images per sample."""
+        return len(self.frame_offsets)
+
+    @classmethod
+    def paper(cls, temporal: bool = False, pretrained: str | None = None) -> "VoxFormerConfig":
+        """VoxFormer-S (current image only), or VoxFormer-T with `temporal` (the current image
+        and 4 earlier ones at the release's offsets −12, −9, −6, −3).
+
+        Args:
+            temporal: VoxFormer-T instead of VoxFormer-S.
+            pretrained: local path of torchvision ResNet-50 weights for the backbone, whose
+                paper preset freezes the stem, layer1 and every BatchNorm (see
+                `ImageBackboneConfig.paper`); None for a random initialisation.
+        """
+        return cls(backbone=ImageBackboneConfig.paper(pretrained), frame_offsets=OFFSETS_T if temporal else OFFSETS_S)
+
+    @classmethod
+    def tiny(cls, temporal: bool = False) -> "VoxFormerConfig":
+        """A model that trains a step in about a second on a laptop CPU: ResNet-18 at a
+        quarter width, d = 32, a 64 x 64 x 8 query grid of 0.8 m voxels, one layer of each
+        attention, logits at 128 x 128 x 16 (train against `target_1_2`)."""
+        return cls(
+            backbone=ImageBackboneConfig.tiny(),
+            query_grid=(64, 64, 8),
+            voxel_size=0.8,
+            d=32,
+            n_cross=1,
+            n_self=1,
+            heads=4,
+            points=4,
+            ffn_dim=64,
+            frame_offsets=OFFSETS_T if temporal else OFFSETS_S,
+            output_shape=(128, 128, 16),
+        )
+
+
+def _check_config(config: VoxFormerConfig) -> None:
+    """Consistency checks that would otherwise fail deep inside the forward pass."""
+    if config.backbone.out_channels != config.d:
+        raise ValueError(
+            f"VoxFormerConfig: the backbone gives {config.backbone.out_channels} channels but d={config.d}; "
+            "image features and queries must share d"
+        )
+    extent = [n * VOXEL_SIZE for n in GRID_SHAPE]  # metres spanned by the SSC volume per axis
+    spans = [n * config.voxel_size for n in config.query_grid]
+    if any(abs(s - e) > 1e-6 for s, e in zip(spans, extent)):
+        raise ValueError(
+            f"VoxFormerConfig: query_grid {config.query_grid} of {config.voxel_size} m voxels spans {spans} m, "
+            f"but the SSC volume is {extent} m"
+        )
+    if any(g % n for g, n in zip(GRID_SHAPE, config.output_shape)):
+        raise ValueError(f"VoxFormerConfig: output_shape {config.output_shape} must divide the benchmark grid {GRID_SHAPE}")
+    if not config.frame_offsets or config.frame_offsets[0] != 0:
+        raise ValueError(f"VoxFormerConfig: frame_offsets must start with 0 (the current frame), got {config.frame_offsets}")
+
+
+def upsample_to_benchmark(grid: Tensor) -> Tensor:
+    """Nearest upsampling of the last three axes to the benchmark grid 256 x 256 x 32.
+
+    Every voxel of a coarser grid is repeated over the fine voxels it covers (a 2 x 2 x 2
+    block at 1:2, the blocks of `kitti.downsample_target`). On labels this is the
+    nearest upsampling of the argmax, which equals the argmax of nearest-upsampled logits.
+
+    Args:
+        grid: Tensor of shape (..., X, Y, Z) giving per-voxel values (train ids
+            (B, X, Y, Z), or logits (B, C, X, Y, Z)) on a grid whose sizes divide
+            (256, 256, 32); indexed [x, y, z] in the LiDAR frame.
+
+    Returns:
+        Tensor of shape (..., 256, 256, 32), same dtype: the input itself when it is
+        already at 256 x 256 x 32.
+    """
+    if grid.ndim < 3 or any(g % n for g, n in zip(GRID_SHAPE, grid.shape[-3:])):
+        raise ValueError(f"upsample_to_benchmark: the last three sizes must divide {GRID_SHAPE}, got {tuple(grid.shape)}")
+    for axis, (g, n) in zip((-3, -2, -1), zip(GRID_SHAPE, grid.shape[-3:])):
+        if g != n:
+            grid = grid.repeat_interleave(g // n, dim=axis)
+    return grid
+
+
+class OutputHead(nn.Module):
+    """Output stage (§3.4): trilinear upsampling of the refined voxel features to the output
+    grid, then LayerNorm over d and Linear d -> classes for every voxel."""
+
+    def __init__(self, d: int, n_classes: int, output_shape: tuple[int, int, int]):
+        super().__init__()
+        self.output_shape = tuple(output_shape)
+        self.norm = nn.LayerNorm(d)
+        self.classifier = nn.Linear(d, n_classes)
+        nn.init.ones_(self.norm.weight)
+        nn.init.zeros_(self.norm.bias)
+        nn.init.xavier_uniform_(self.classifier.weight)
+        nn.init.zeros_(self.classifier.bias)
+
+    def forward(self, voxels: Tensor, grid: tuple[int, int, int]) -> Tensor:
+        """(B, h·w·z, d) voxel features, x-major -> logits (B, n_classes, X, Y, Z)."""
+        B, N, d = voxels.shape
+        h, w, z = grid
+        x = voxels.transpose(1, 2).reshape(B, d, h, w, z)  # (B, d, h, w, z)
+        # 1. Trilinear upsampling to the output grid.
+        x = F.interpolate(x, size=self.output_shape, mode="trilinear", align_corners=False)  # (B, d, X, Y, Z)
+        # 2. LayerNorm over d and a linear classifier, per voxel.
+        x = self.classifier(self.norm(x.movedim(1, -1)))  # (B, X, Y, Z, n_classes)
+        return x.movedim(-1, 1)  # (B, n_classes, X, Y, Z)
+
+
+class VoxFormer(nn.Module):
+    """Stage 2 of VoxFormer (Fig. 2): VoxFormer-S with one frame, VoxFormer-T with several."""
+
+    def __init__(self, config: VoxFormerConfig):
+        super().__init__()
+        _check_config(config)
+        self.config = config
+        c = config
+        self.backbone = ImageBackbone(c.backbone)
+        self.queries = VoxelQueries(c.query_grid, c.d)
+        self.cross_layers = nn.ModuleList(
+            CrossAttentionLayer(c.d, c.heads, 1, c.points, c.ffn_dim, c.dropout) for _ in range(c.n_cross)
+        )
+        self.self_layers = nn.ModuleList(
+            SelfAttentionLayer(c.d, c.heads, c.points, c.ffn_dim, c.dropout) for _ in range(c.n_self)
+        )
+        self.head = OutputHead(c.d, c.n_classes, c.output_shape)
+        centres = geometry.voxel_centers(c.query_grid, c.voxel_size, VOX_ORIGIN)  # (h, w, z, 3)
+        self.register_buffer(
+            "voxel_centres", torch.as_tensor(centres, dtype=torch.float32).reshape(-1, 3), persistent=False
+        )  # (Nq, 3), metres, LiDAR frame, x-major like the query table
+
+    def image_features(self, images: Tensor) -> Tensor:
+        """F^2D of every frame.
+
+        Args:
+            images: uint8 Tensor of shape (B, T, H, W, 3) giving RGB images, current frame
+                first (the dataset's "images").
+
+        Returns:
+            Tensor of shape (B, T, d, ceil(H / 16), ceil(W / 16)) giving the FPN features.
+        """
+        B, T, H, W, _ = images.shape
+        x = normalize_images(images)  # (B, T, 3, H, W)
+        x = self.backbone(x.reshape(B * T, 3, H, W))  # (B·T, d, Hf, Wf)
+        return x.view(B, T, *x.shape[1:])  # (B, T, d, Hf, Wf)
+
+    def propose(self, m_out: Tensor | Proposals) -> Proposals:
+        """Eq. 2's selection of query proposals on this model's query grid.
+
+        Args:
+            m_out: bool (or 0/1) Tensor of shape (B, X, Y, Z) giving stage 1's occupancy,
+                indexed [x, y, z], on the query grid or on a finer grid whose sizes are
+                multiples of it (then max-pooled: a query is proposed when any of its
+                sub-voxels is occupied); or a `queries.Proposals` on the query grid, used
+                as given (e.g. `queries.propose(m, "dense")` or `"random"`).
+
+        Returns:
+            `queries.Proposals` on the model's device.
+        """
+        h, w, z = self.config.query_grid
+        device = self.voxel_centres.device
+        if isinstance(m_out, Proposals):
+            if m_out.index.ndim != 2 or m_out.mask.shape != m_out.index.shape:
+                raise ValueError(
+                    f"Proposals: index and mask must both be (B, Np), got {tuple(m_out.index.shape)}, {tuple(m_out.mask.shape)}"
+                )
+            if m_out.index.numel() and not 0 <= int(m_out.index.min()) <= int(m_out.index.max()) < h * w * z:
+                raise ValueError(f"Proposals: indices must lie in 0..{h * w * z - 1} for the query grid {(h, w, z)}")
+            return Proposals(m_out.index.to(device), m_out.mask.to(device), m_out.count.to(device))
+        m_out = torch.as_tensor(m_out, device=device)
+        if m_out.ndim != 4 or any(n < g or n % g for n, g in zip(m_out.shape[1:], (h, w, z))):
+            raise ValueError(
+                f"m_out must be (B, X, Y, Z) with X, Y, Z multiples of the query grid {(h, w, z)}, got {tuple(m_out.shape)}"
+            )
+        factor = tuple(n // g for n, g in zip(m_out.shape[1:], (h, w, z)))
+        occupied = m_out != 0  # (B, X, Y, Z)
+        if factor != (1, 1, 1):
+            occupied = F.max_pool3d(occupied.float()[:, None], factor)[:, 0] > 0  # (B, h, w, z)
+        return queries.propose(occupied)
+
+    def _prepare_inputs(self, images, P2, Tr, lidar_to_frame) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Shape checks; everything onto the model's device, the matrices in its dtype."""
+        dtype, device = self.voxel_centres.dtype, self.voxel_centres.device
+        T = self.config.n_frames
+        images = torch.as_tensor(images, device=device)
+        if images.ndim != 5 or images.shape[1] != T or images.shape[-1] != 3 or images.dtype != torch.uint8:
+            raise ValueError(f"images must be uint8 (B, T={T}, H, W, 3), got {images.dtype} {tuple(images.shape)}")
+        B = images.shape[0]
+        P2, Tr, lidar_to_frame = (torch.as_tensor(m, dtype=dtype, device=device) for m in (P2, Tr, lidar_to_frame))
+        if P2.shape != (B, 3, 4) or Tr.shape != (B, 4, 4) or lidar_to_frame.shape != (B, T, 4, 4):
+            raise ValueError(
+                f"expected P2 ({B}, 3, 4), Tr ({B}, 4, 4), lidar_to_frame ({B}, {T}, 4, 4); got "
+                f"{tuple(P2.shape)}, {tuple(Tr.shape)}, {tuple(lidar_to_frame.shape)}"
+            )
+        return images, P2, Tr, lidar_to_frame
+
+    def forward(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor, m_out: Tensor | Proposals) -> Tensor:
+        """Semantic scene completion logits from the images and stage 1's occupancy.
+
+        Args:
+            images: uint8 Tensor of shape (B, T, H, W, 3) giving RGB images of the T =
+                len(config.frame_offsets) frames, current first.
+            P2: Tensor of shape (B, 3, 4) giving camera 2's projection matrix (pixels).
+            Tr: Tensor of shape (B, 4, 4) giving the LiDAR -> camera-0 transform (metres).
+            lidar_to_frame: Tensor of shape (B, T, 4, 4) giving, per frame, the transform
+                from the current LiDAR frame to that frame's LiDAR frame (identity first).
+            m_out: bool Tensor of shape (B, X, Y, Z) giving stage 1's occupancy on the
+                query grid or a multiple of it (paper: (B, 128, 128, 16)), or a
+                `queries.Proposals`; see `propose`. No proposal at all is fine: every voxel
+                then starts as the mask token.
+
+        Returns:
+            Tensor of shape (B, n_classes, X, Y, Z) = (B, 20, *config.output_shape) giving
+            unnormalised class scores per voxel of the output grid, indexed [x, y, z] in the
+            current LiDAR frame.
+        """
+        images, P2, Tr, lidar_to_frame = self._prepare_inputs(images, P2, Tr, lidar_to_frame)
+        B, T, H, W, _ = images.shape
+        grid = self.config.query_grid
+
+        # 1. Image features F^2D of every frame.
+        features = self.image_features(images)  # (B, T, d, Hf, Wf)
+
+        # 2. Query proposals (Eq. 2): Q_p, their positional embeddings and voxel centres.
+        proposals = self.propose(m_out)
+        if proposals.index.shape[0] != B:
+            raise ValueError(f"m_out holds {proposals.index.shape[0]} samples but images hold {B}")
+        x, pos = self.queries(proposals)  # (B, Np, d), (B, Np, d)
+        centres = self.voxel_centres[proposals.index]  # (B, Np, 3), metres, current LiDAR frame
+
+        # 3. Deformable cross-attention from the proposals to their hit views (Eq. 4).
+        for layer in self.cross_layers:
+            x = layer(x, pos, centres, [features], P2, Tr, lidar_to_frame, (H, W), proposals.mask)  # (B, Np, d)
+
+        # 4. F^3D: the updated proposals at their voxels, the mask token everywhere else.
+        voxels = self.queries.complete(x, proposals)  # (B, Nq, d)
+
+        # 5. 3D deformable self-attention over all voxels (Eq. 5), positional embedding on every voxel.
+        pos_all = self.queries.positional_embedding()[None]  # (1, Nq, d)
+        for layer in self.self_layers:
+            voxels = layer(voxels, pos_all, grid)  # (B, Nq, d)
+
+        # 6-7. Upsample to the output grid, classify every voxel.
+        return self.head(voxels, grid)  # (B, n_classes, X, Y, Z)
+
+    @torch.no_grad()
+    def predict(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor, m_out: Tensor | Proposals) -> Tensor:
+        """Train ids on the benchmark grid, whatever the output grid of the preset.
+
+        Arguments as in `forward`. Runs without gradients in the model's current mode
+        (call `.eval()` first for dropout off and BatchNorm's running statistics).
+
+        Returns:
+            int64 Tensor of shape (B, 256, 256, 32) giving the argmax class 0..19 of every
+            voxel, nearest-upsampled (`upsample_to_benchmark`) when the output grid is
+            coarser; indexed [x, y, z] in the current LiDAR frame.
+        """
+        return upsample_to_benchmark(self(images, P2, Tr, lidar_to_frame, m_out).argmax(1))
+
+
+def _count(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def parameter_table(model: VoxFormer) -> dict[str, int]:
+    """Parameter count of every part of the model, frozen parameters included.
+
+    Returns:
+        dict from part name to count, in the order of Fig. 2, and "total", their sum (all
+        of `model.parameters()`). Add `RESNET50_LAYER4_PARAMETERS` to compare the paper
+        preset with the paper's 57.90 M, which counts ResNet-50's unused layer4.
+    """
+    q = model.queries
+    table = {
+        "backbone (ResNet to layer3)": _count(model.backbone.resnet),
+        "FPN": _count(model.backbone.fpn),
+        "query table Q": q.table.numel(),
+        "positional embedding + mask token": sum(p.numel() for p in (q.pos_x, q.pos_y, q.pos_z, q.mask_token)),
+        "cross-attention layers": _count(model.cross_layers),
+        "self-attention layers": _count(model.self_layers),
+        "output head": _count(model.head),
+    }
+    table["total"] = sum(table.values())
+    return table
