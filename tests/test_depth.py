@@ -54,10 +54,17 @@ def test_depth_errors_by_hand():
 def test_error_by_distance_bins():
     true = np.array([2.0, 7.0, 8.0, 45.0, 70.0])
     pred = np.array([3.0, 7.5, 9.5, 40.0, 60.0])
-    centres, mean_abs, count = depth.error_by_distance(pred, true, edges=(0, 5, 10, 50))
+    centres, mean_abs, count = depth.error_by_distance(pred, true, edges=(0, 5, 10, 50), statistic="mean")
     np.testing.assert_allclose(centres, [2.5, 7.5, 30.0])
     np.testing.assert_allclose(mean_abs, [1.0, 1.0, 5.0])
     assert count.tolist() == [1, 2, 1]  # 70 m lies beyond the last edge
+    true = np.array([6.0, 7.0, 8.0, 20.0])
+    pred = np.array([6.1, 7.5, 12.0, 0.0])  # no prediction at 20 m
+    _, median_abs, count = depth.error_by_distance(pred, true, edges=(5, 10, 50))
+    np.testing.assert_allclose(median_abs, [0.5, np.nan])
+    assert count.tolist() == [3, 0]
+    with pytest.raises(ValueError, match="statistic"):
+        depth.error_by_distance(pred, true, statistic="max")
 
 
 def test_stereo_rejects_mismatched_images():

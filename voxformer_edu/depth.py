@@ -130,24 +130,30 @@ def depth_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
     }
 
 
-def error_by_distance(pred: np.ndarray, true: np.ndarray, edges=(0, 5, 10, 15, 20, 30, 40, 50, 60)):
-    """Mean absolute depth error per true-distance bin (pixels where both have a depth).
+def error_by_distance(pred: np.ndarray, true: np.ndarray, edges=(0, 5, 10, 15, 20, 30, 40, 50, 60),
+                      statistic: str = "median"):
+    """Absolute depth error per true-distance bin (pixels where both have a depth).
+
+    Args:
+        pred, true: float arrays (H, W) in metres, 0 = no depth.
+        edges: bin edges in metres; bin k holds edges[k] <= true < edges[k + 1].
+        statistic: "median" (the typical error) or "mean" (which mismatches dominate).
 
     Returns:
-        centres: float64 (K,) bin centres in metres; mean_abs: float64 (K,) mean |pred − true|
-        in metres (nan for an empty bin); count: int64 (K,) pixels per bin.
+        centres: float64 (K,) bin centres in metres; error: float64 (K,) the statistic of
+        |pred − true| in metres (nan for an empty bin); count: int64 (K,) pixels per bin.
     """
+    if statistic not in ("median", "mean"):
+        raise ValueError(f"statistic must be 'median' or 'mean', got {statistic!r}")
     edges = np.asarray(edges, np.float64)
     both = (true > 0) & (pred > 0)
     t, err = true[both].astype(np.float64), np.abs(pred[both] - true[both]).astype(np.float64)
     bins = np.digitize(t, edges) - 1  # bin k holds edges[k] <= t < edges[k+1]
     K = len(edges) - 1
-    keep = (bins >= 0) & (bins < K)
-    count = np.bincount(bins[keep], minlength=K)
-    total = np.bincount(bins[keep], weights=err[keep], minlength=K)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean_abs = np.where(count > 0, total / np.maximum(count, 1), np.nan)
-    return (edges[:-1] + edges[1:]) / 2, mean_abs, count
+    reduce = np.median if statistic == "median" else np.mean
+    error = np.array([reduce(err[bins == k]) if (bins == k).any() else np.nan for k in range(K)])
+    count = np.array([(bins == k).sum() for k in range(K)], dtype=np.int64)
+    return (edges[:-1] + edges[1:]) / 2, error, count
 
 
 def write_stereo_depth(seq_dir, frames, config: StereoConfig | None = None, out_dir: str = "depth") -> None:
