@@ -10,8 +10,10 @@ P3 = np.array([[718.856, 0, 607.1928, -337.2877], [0, 718.856, 185.2157, 2.36905
 
 
 def test_focal_baseline_of_sequence_00():
-    assert depth.stereo_focal_baseline(P2, P3) == pytest.approx(45.38225 + 337.2877)
-    assert depth.stereo_focal_baseline(P2, P3) / 718.856 == pytest.approx(0.5323, abs=1e-4)
+    # f (t2x - t3x) with t = K^-1 P[:, 3]: t_x = (P[0, 3] - c_u P[2, 3]) / f
+    expected = (45.38225 - 607.1928 * 0.003779761) - (-337.2877 - 607.1928 * 0.004915215)
+    assert depth.stereo_focal_baseline(P2, P3) == pytest.approx(expected, rel=1e-12)
+    assert depth.stereo_focal_baseline(P2, P3) / 718.856 == pytest.approx(0.5333, abs=1e-4)
     with pytest.raises(ValueError, match="right of cam2"):
         depth.stereo_focal_baseline(P3, P2)
 

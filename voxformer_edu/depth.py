@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from voxformer_edu.geometry import split_projection
+
 
 @dataclass
 class StereoConfig:
@@ -36,13 +38,15 @@ class StereoConfig:
 def stereo_focal_baseline(P2: np.ndarray, P3: np.ndarray) -> float:
     """f·B in pixel·metres of the rectified pair (cam2, cam3).
 
-    P = K [I | t] for both cameras, so P[0, 3] = f_u · t_x and f·B = P2[0, 3] − P3[0, 3]
-    (382.67 for KITTI sequence 00: a 0.532 m baseline, not the nominal 0.54 m).
+    P = K [I | t] for both cameras (`geometry.split_projection`), so f·B = f_u (t2_x − t3_x):
+    383.36 for KITTI sequence 00, a 0.5333 m baseline (not the nominal 0.54 m, and not
+    P2[0, 3] − P3[0, 3] = 382.67, which mixes in c_u (t2_z − t3_z)).
     """
-    P2, P3 = np.asarray(P2, np.float64), np.asarray(P3, np.float64)
-    if not np.allclose(P2[:, :3], P3[:, :3]):
+    K2, t2 = split_projection(P2)
+    K3, t3 = split_projection(P3)
+    if not np.allclose(K2, K3):
         raise ValueError("P2 and P3 must share the intrinsics of a rectified pair")
-    fb = P2[0, 3] - P3[0, 3]
+    fb = K2[0, 0] * (t2[0] - t3[0])
     if fb <= 0:
         raise ValueError(f"P2/P3 give a baseline f·B = {fb:.3f}: cam3 must sit right of cam2")
     return float(fb)

@@ -343,8 +343,8 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"write_image({path}): expected uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
-    # level 9: about 20 % smaller than OpenCV's default for the same pixels
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    # level 6: about 15 % smaller than OpenCV's default (1) at 0.1 s per 1241 x 376 image
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 6])
     if not ok:
         raise ValueError(f"write_image({path}): PNG encoding failed")
     _atomic_write(Path(path), buf.tobytes())
@@ -378,12 +378,16 @@ def read_depth(path: str | os.PathLike, crop: bool = True) -> np.ndarray:
     return np.ascontiguousarray(depth)
 
 
-def write_depth(path: str | os.PathLike, depth: np.ndarray) -> None:
-    """Write a depth map, float (H, W) in metres (0 = no depth), as float32 `.npy`."""
+def write_depth(path: str | os.PathLike, depth: np.ndarray, dtype=np.float32) -> None:
+    """Write a depth map, float (H, W) in metres (0 = no depth), as a `.npy` of `dtype`.
+
+    float32 is the usual format of a stereo network's output; float16 halves the file
+    (its spacing is 3 cm at 50 m), which `read_depth` reads back as float32.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npy")
-    np.save(tmp, np.asarray(depth, dtype=np.float32))
+    np.save(tmp, np.asarray(depth, dtype=dtype))
     os.replace(tmp, path)
 
 
