@@ -50,7 +50,7 @@ def run(sample_root, out_dir, sequence: str = "00") -> dict:
     t0 = time.perf_counter()
     sample_root, out_dir = Path(sample_root), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    dataset = SemanticKittiSSC(sample_root, [sequence], depth_dir=None, right=True)
+    dataset = SemanticKittiSSC(sample_root, [sequence], depth_dir=None)
     if len(dataset) == 0:
         raise kitti.KittiFormatError(f"{kitti.sequence_dir(sample_root, sequence)}: no labelled frames")
     seq_dir = kitti.sequence_dir(sample_root, sequence)
@@ -62,8 +62,12 @@ def run(sample_root, out_dir, sequence: str = "00") -> dict:
             item = dataset[i]
             frame, image, target = item["frame"], item["images"][0], item["target"]
             P2, Tr = item["P2"], item["Tr"]
-            # 1. stereo depth (cam2 | cam3) -> 2. Eq. 1 pseudo point cloud -> 3. M_in
-            stereo = depth.stereo_depth(image, item["image_right"], P2, P3)
+            # 1. stereo depth (cam2 | cam3, full images, then the paper's crop)
+            stem = kitti.frame_name(frame)
+            left = kitti.read_image(seq_dir / "image_2" / f"{stem}.png", crop=False)
+            right = kitti.read_image(seq_dir / "image_3" / f"{stem}.png", crop=False)
+            stereo = depth.stereo_depth(left, right, P2, P3)[: image.shape[0], : image.shape[1]]
+            # 2. Eq. 1: the pseudo point cloud in the LiDAR frame -> 3. M_in
             points = geometry.depth_to_lidar(stereo, P2, Tr)
             m_in = geometry.voxelize(points)
             scores.add_batch(m_in.astype(np.uint8), target)  # class 1 = "occupied": completion scores only
