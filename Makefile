@@ -25,7 +25,7 @@ demo: $(STAMP)
 	$(BIN)/voxformer-edu demo --out outputs
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile tests notebooks --nbval --sanitize-with notebooks/sanitize.cfg
+	$(BIN)/python -m pytest -n 2 --dist loadfile tests notebooks --nbval --nbval-sanitize-with notebooks/sanitize.cfg
 
 clean:
 	rm -rf $(VENV) outputs
