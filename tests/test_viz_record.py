@@ -348,3 +348,11 @@ def test_recorder_rejects_bad_input(tmp_path):
     with pytest.raises(RuntimeError, match="closed"):
         rec.log_points("world/points", np.zeros((5, 3)))
     assert "world/prediction" not in record.read_entities(tmp_path / "bad.rrd")
+
+
+def test_occupancy_by_truth():
+    occupied = np.array([True, True, True, False]).reshape(1, 1, 4)
+    target = np.array([9, 0, 255, 13], dtype=np.uint8).reshape(1, 1, 4)
+    assert viz.occupancy_by_truth(occupied, target).reshape(-1).tolist() == [9, 255, 255, 0]
+    with pytest.raises(ValueError, match="shape"):
+        viz.occupancy_by_truth(occupied, target[..., :3])

@@ -217,6 +217,23 @@ def _first_drawn_colour(grid, axis: int, from_end: bool, hide_ignored: bool, bac
     return rgb
 
 
+def occupancy_by_truth(occupied, target) -> np.ndarray:
+    """Colour an occupancy grid by the ground truth, to see what it gets right.
+
+    Args:
+        occupied: bool array of shape (X, Y, Z) giving predicted occupancy (M_in, M_out).
+        target: uint8 array of the same shape giving train ids (0 empty, 255 ignored).
+
+    Returns:
+        uint8 array (X, Y, Z): 0 where not occupied; the true class where occupied and the
+        target is a class; 255 (drawn grey) where occupied but the target is empty or ignored.
+    """
+    occupied, target = np.asarray(occupied, dtype=bool), np.asarray(target)
+    if occupied.shape != target.shape:
+        raise ValueError(f"occupied has shape {occupied.shape} but target has shape {target.shape}")
+    return np.where(occupied, np.where(target == 0, IGNORE, target), 0).astype(np.uint8)
+
+
 def bev_image(labels, hide_ignored: bool = False, background=BACKGROUND_COLOR) -> np.ndarray:
     """Bird's-eye view of a voxel grid: per (x, y) column, the colour of its highest voxel.
 
