@@ -79,8 +79,7 @@ def main() -> None:
     for seq in args.sequences:
         ensure_validation(Path(args.dataset), seq, frames=50, seed=2)
     state = train.load_checkpoint(args.checkpoint)
-    model = train.build_model(train.TrainConfig(**state["config"]))
-    model.load_state_dict(state["model"])
+    model = train.load_model(args.checkpoint)
     frames = train.Stage1Frames(args.dataset, args.sequences, progress=False)
     scores = train.evaluate_stage1(model, frames)
 

@@ -166,6 +166,14 @@ def load_checkpoint(path) -> dict:
         raise ValueError(f"{path}: not a readable voxformer_edu checkpoint ({exc})") from None
 
 
+def load_model(path) -> torch.nn.Module:
+    """The trained network of a checkpoint written by `train`, in eval mode."""
+    state = load_checkpoint(path)
+    model = build_model(TrainConfig(**state["config"]))
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
 def _scalar_scores(results: dict) -> dict:
     """{range: {iou, precision, recall}} as plain floats, for checkpoints and printing."""
     return {f"{r:g}": {k: float(s[k]) for k in ("iou", "precision", "recall")} for r, s in results.items()}

@@ -1,0 +1,47 @@
+"""`voxformer-edu demo` on the bundled sample: outputs, recording contents, clear errors."""
+
+from pathlib import Path
+
+import pytest
+
+from voxformer_edu import cli, demo, kitti, record
+
+SAMPLE = Path(__file__).resolve().parent.parent / "data_samples"
+
+
+def test_demo_writes_recording_and_figures(tmp_path, capsys):
+    results = demo.run(SAMPLE, tmp_path)
+    out = capsys.readouterr().out
+    assert "M_out IoU" in out and str(tmp_path / "demo.rrd") in out
+    for name in ("image.png", "depth.png", "depth_error.png", "bev.png", "bev_stage1.png"):
+        assert (tmp_path / name).stat().st_size > 1000, name
+    entities = record.read_entities(tmp_path / "demo.rrd")
+    for entity in ("world/camera", "world/camera/image", "world/camera/depth", "world/pseudo_points", "world/m_in",
+                   "world/m_out", "world/proposals", "world/ground_truth", "world/errors/false_positive",
+                   "world/errors/false_negative"):
+        assert entity in entities, entity
+    assert "Boxes3D:class_ids" in entities["world/ground_truth"]
+    # correction beats raw depth on the sample, at every range
+    for r in results["m_in"]:
+        assert results["m_out"][r]["iou"] > results["m_in"][r]["iou"]
+
+
+def test_demo_errors_name_what_is_missing(tmp_path, capsys):
+    assert cli.main(["demo", "--sample", str(tmp_path / "nothing"), "--out", str(tmp_path)]) == 2
+    assert "no sequences/ folder" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="none.pt: checkpoint not found"):
+        demo.run(SAMPLE, tmp_path, stage1_checkpoint=tmp_path / "none.pt")
+    # a corrupt label file is reported by name
+    bad = tmp_path / "bad"
+    seq = kitti.sequence_dir(bad, 0)
+    seq.mkdir(parents=True)
+    for f in kitti.sequence_dir(SAMPLE, 0).rglob("*"):
+        if f.is_file():
+            target = seq / f.relative_to(kitti.sequence_dir(SAMPLE, 0))
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.symlink_to(f)
+    label = seq / "voxels" / "000000.label"
+    label.unlink()
+    label.write_bytes(b"\0" * 1000)
+    with pytest.raises(kitti.KittiFormatError, match="000000.label"):
+        demo.run(bad, tmp_path / "out")
