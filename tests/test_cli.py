@@ -51,4 +51,5 @@ def test_evaluate_missing_prediction_is_a_message(tmp_path, capsys):
 
 def test_module_entry_point():
     out = subprocess.run([sys.executable, "-m", "voxformer_edu", "--help"], capture_output=True, text=True, check=True)
-    assert "demo" in out.stdout and "synth" in out.stdout and "evaluate" in out.stdout
+    for command in ("demo", "synth", "train", "predict", "evaluate"):
+        assert command in out.stdout
