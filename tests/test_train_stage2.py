@@ -47,10 +47,10 @@ def test_proposal_files_are_msb_first_packed_bits(tmp_path):
     assert len(raw) == 32768 and raw[0] == 0x80 and raw[1] == 0x40 and raw[-1] == 0x01 and sum(raw) == 0x80 + 0x40 + 1
     assert np.array_equal(train.read_proposals(path), m)
     assert train.proposals_path(tmp_path, 0, 0) == path
-    with pytest.raises(ValueError, match=r"000000.bin\): M_out has shape \(256, 256, 32\)"):
+    with pytest.raises(ValueError, match=r"000000.bin\): grid has shape \(256, 256, 32\), expected \(128, 128, 16\)"):
         train.write_proposals(path, np.zeros((256, 256, 32), bool))
     path.write_bytes(raw[:100])
-    with pytest.raises(kitti.KittiFormatError, match="000000.bin: expected 32768 bytes"):
+    with pytest.raises(kitti.KittiFormatError, match="000000.bin: expected 32768 packed bytes .* 128x128x16 grid"):
         train.read_proposals(path)
     with pytest.raises(FileNotFoundError, match="000005.bin: proposals file not found"):
         train.read_proposals(path.with_name("000005.bin"))

@@ -151,12 +151,12 @@ def completion_target(raw: np.ndarray, invalid: np.ndarray | None = None, source
 # Voxel files
 
 
-def _check_size(path: Path, data: np.ndarray, expected: int, what: str) -> None:
+def _check_size(path: Path, data: np.ndarray, expected: int, what: str, shape=GRID_SHAPE) -> None:
     if data.size != expected:
         raise KittiFormatError(
             f"{path}: expected {expected} {what} ({expected * data.itemsize} bytes) for a "
-            f"{GRID_SHAPE[0]}x{GRID_SHAPE[1]}x{GRID_SHAPE[2]} grid, found {data.size} "
-            f"({data.size * data.itemsize} bytes); the file is truncated or not an SSC voxel file"
+            f"{'x'.join(map(str, shape))} grid, found {data.size} "
+            f"({data.size * data.itemsize} bytes); the file is truncated or not a voxel file of that grid"
         )
 
 
@@ -169,26 +169,31 @@ def _atomic_write(path: Path, payload: bytes) -> None:
     os.replace(tmp, path)
 
 
-def read_bin(path: str | os.PathLike) -> np.ndarray:
-    """Read a packed-bit voxel file (`.bin`, `.invalid` or `.occluded`).
+def read_bin(path: str | os.PathLike, shape=GRID_SHAPE) -> np.ndarray:
+    """Read a packed-bit voxel file (`.bin`, `.invalid`, `.occluded`, or stage-1 proposals).
 
-    The file holds 256*256*32 bits packed MSB-first into 262,144 bytes: voxel k is
-    `(byte[k // 8] >> (7 - k % 8)) & 1`, with k = x*256*32 + y*32 + z.
+    The file holds X*Y*Z bits packed MSB-first (262,144 bytes for 256 x 256 x 32): voxel k
+    is `(byte[k // 8] >> (7 - k % 8)) & 1`, with k = x*Y*Z + y*Z + z.
+
+    Args:
+        shape: (X, Y, Z) of the grid; the SSC grid unless given (e.g. (128, 128, 16)).
 
     Returns:
-        bool array of shape (256, 256, 32), indexed [x, y, z].
+        bool array of shape (X, Y, Z), indexed [x, y, z].
     """
     path = Path(path)
+    if not path.is_file():
+        raise KittiFormatError(f"{path}: voxel file not found")
     packed = np.fromfile(path, dtype=np.uint8)
-    _check_size(path, packed, N_VOXELS // 8, "packed bytes")
-    return np.unpackbits(packed).astype(bool).reshape(GRID_SHAPE)  # (X, Y, Z)
+    _check_size(path, packed, int(np.prod(shape)) // 8, "packed bytes", shape)
+    return np.unpackbits(packed).astype(bool).reshape(shape)  # (X, Y, Z)
 
 
-def write_bin(path: str | os.PathLike, grid: np.ndarray) -> None:
-    """Write a bool (or 0/1) array of shape (256, 256, 32) as a packed-bit voxel file."""
+def write_bin(path: str | os.PathLike, grid: np.ndarray, shape=GRID_SHAPE) -> None:
+    """Write a bool (or 0/1) array of shape `shape` (default 256 x 256 x 32) as a packed-bit voxel file."""
     grid = np.asarray(grid)
-    if grid.shape != GRID_SHAPE:
-        raise ValueError(f"write_bin({path}): grid has shape {grid.shape}, expected {GRID_SHAPE}")
+    if grid.shape != tuple(shape):
+        raise ValueError(f"write_bin({path}): grid has shape {grid.shape}, expected {tuple(shape)}")
     if not np.isin(grid, (0, 1)).all():
         raise ValueError(f"write_bin({path}): grid must hold only 0/1 or booleans")
     _atomic_write(Path(path), np.packbits(grid.astype(np.uint8).reshape(-1)).tobytes())

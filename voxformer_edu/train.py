@@ -359,28 +359,14 @@ def write_proposals(path, m_out) -> None:
     (byte[k // 8] >> (7 - k % 8)) & 1. The file is written atomically.
     """
     m_out = m_out.detach().cpu().numpy() if isinstance(m_out, torch.Tensor) else np.asarray(m_out)
-    if m_out.shape != QUERY_GRID:
-        raise ValueError(f"write_proposals({path}): M_out has shape {m_out.shape}, expected {QUERY_GRID}")
-    if not np.isin(m_out, (0, 1)).all():
-        raise ValueError(f"write_proposals({path}): M_out must hold only 0/1 or booleans")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(np.packbits(m_out.astype(np.uint8).reshape(-1)).tobytes())
-    os.replace(tmp, path)
+    kitti.write_bin(path, m_out, shape=QUERY_GRID)
 
 
 def read_proposals(path) -> np.ndarray:
     """Read a file of `write_proposals`: bool array (128, 128, 16), indexed [x, y, z]."""
-    path = Path(path)
-    if not path.is_file():
+    if not Path(path).is_file():
         raise FileNotFoundError(f"{path}: proposals file not found (write them with `voxformer-edu predict --stage 1`)")
-    packed = np.fromfile(path, dtype=np.uint8)
-    if packed.size != PROPOSAL_BYTES:
-        raise kitti.KittiFormatError(
-            f"{path}: expected {PROPOSAL_BYTES} bytes (128x128x16 packed bits), found {packed.size}"
-        )
-    return np.unpackbits(packed).astype(bool).reshape(QUERY_GRID)  # (128, 128, 16)
+    return kitti.read_bin(path, shape=QUERY_GRID)
 
 
 @torch.no_grad()
