@@ -185,6 +185,11 @@ def _launched() -> bool:
     return all(k in os.environ for k in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT"))
 
 
+def _device(device: str | None) -> torch.device:
+    """`device`, or CUDA when available, else the CPU."""
+    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+
 def setup_world(device: str | None = None) -> World:
     """Join the torchrun job this process belongs to, if any.
 
@@ -197,7 +202,7 @@ def setup_world(device: str | None = None) -> World:
         `World` of this process.
     """
     if not _launched() and not tdist.is_initialized():
-        return World(device=torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))
+        return World(device=_device(device))
     use_cuda = torch.cuda.is_available() and device != "cpu"
     owns = not tdist.is_initialized()
     if owns:
@@ -503,13 +508,28 @@ def config_of(state: dict) -> TrainConfig:
     return TrainConfig(**state["config"])
 
 
-def load_model(path) -> torch.nn.Module:
-    """The trained network of a checkpoint written by `train`, on the CPU in eval mode:
-    `occupancy.OccupancyNet` (stage 1) or `model.VoxFormer` (stage 2)."""
-    state = load_checkpoint(path)
-    model = build_model(config_of(state), load_pretrained=False)
+def model_from_state(state: dict, stage: int | None = None, device=None, source="checkpoint") -> torch.nn.Module:
+    """The trained network of a loaded checkpoint, on `device` (default the CPU) in eval mode.
+
+    Args:
+        state: what `load_checkpoint` returned.
+        stage: refuse a checkpoint of the other stage (None: either).
+        device: where the model goes.
+        source: the checkpoint's name for error messages.
+    """
+    cfg = config_of(state)
+    if stage is not None and cfg.stage != stage:
+        raise ValueError(f"{source}: a stage-{cfg.stage} checkpoint, expected stage {stage}")
+    model = build_model(cfg, load_pretrained=False)
     model.load_state_dict(state["model"])
-    return model.eval()
+    return model.to(device or "cpu").eval()
+
+
+def load_model(path, stage: int | None = None, device=None) -> torch.nn.Module:
+    """The trained network of a checkpoint written by `train`, on `device` (default the
+    CPU) in eval mode: `occupancy.OccupancyNet` (stage 1) or `model.VoxFormer` (stage 2);
+    with `stage`, a checkpoint of the other stage is refused."""
+    return model_from_state(load_checkpoint(path), stage, device, source=str(path))
 
 
 def _scalar_scores(results: dict, keys=("iou", "precision", "recall")) -> dict:
@@ -684,7 +704,7 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
         val_set = Stage1Frames(cfg.dataset, cfg.val_sequences, cfg.depth_dir, progress) if cfg.val_sequences else None
         key, weights = "target_1_2", None
     else:
-        stage1 = _load_stage(cfg.stage1_checkpoint, 1, device) if cfg.stage1_checkpoint else None
+        stage1 = load_model(cfg.stage1_checkpoint, 1, device) if cfg.stage1_checkpoint else None
         offsets = net.config.frame_offsets
 
         def frames(sequences):
@@ -779,21 +799,6 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
 # Export: stage 1's proposals, stage 2's predictions
 
 
-def _device(device: str | None) -> torch.device:
-    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-
-
-def _load_stage(path, stage: int, device: torch.device) -> torch.nn.Module:
-    """`load_model` on `device`, refusing a checkpoint of the other stage."""
-    state = load_checkpoint(path)
-    cfg = config_of(state)
-    if cfg.stage != stage:
-        raise ValueError(f"{path}: a stage-{cfg.stage} checkpoint, expected stage {stage}")
-    model = build_model(cfg, load_pretrained=False)
-    model.load_state_dict(state["model"])
-    return model.to(device).eval()
-
-
 @torch.no_grad()
 def predict_proposals(checkpoint, dataset, sequences, out, depth_dir: str = "depth", device: str | None = None,
                       progress: bool = True) -> list[Path]:
@@ -815,7 +820,7 @@ def predict_proposals(checkpoint, dataset, sequences, out, depth_dir: str = "dep
     Returns:
         The paths written, in order.
     """
-    stage1 = _load_stage(checkpoint, 1, _device(device))
+    stage1 = load_model(checkpoint, 1, _device(device))
     written = []
     for sequence in sequences:
         frames = SemanticKittiSSC(dataset, [sequence], depth_dir=depth_dir, images=False,
@@ -854,13 +859,14 @@ def predict_labels(checkpoint, dataset, sequences, out, stage1_checkpoint=None, 
         The paths written, in order.
     """
     device = _device(device)
-    model = _load_stage(checkpoint, 2, device)
+    state = load_checkpoint(checkpoint)
+    model = model_from_state(state, 2, device, source=str(checkpoint))
     if stage1_checkpoint is None and proposals_dir is None:
-        cfg = config_of(load_checkpoint(checkpoint))
+        cfg = config_of(state)
         stage1_checkpoint, proposals_dir = cfg.stage1_checkpoint, cfg.proposals_dir
     if stage1_checkpoint is not None and proposals_dir is not None:
         raise ValueError("predict_labels: pass stage1_checkpoint or proposals_dir, not both")
-    stage1 = None if stage1_checkpoint is None else _load_stage(stage1_checkpoint, 1, device)
+    stage1 = None if stage1_checkpoint is None else load_model(stage1_checkpoint, 1, device)
     written = []
     for sequence in sequences:
         frames = Stage2Frames(dataset, [sequence], model.config.frame_offsets, stage1, proposals_dir, depth_dir,
