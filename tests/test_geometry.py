@@ -148,3 +148,12 @@ def test_projection_is_batched_over_frames():
         np.testing.assert_allclose(d[t].numpy(), d_t, rtol=1e-12)
     hits = geometry.image_hits(uv, d, (370, 1220))
     assert hits.shape == (2, 7)
+
+
+def test_downsample_occupancy():
+    m = torch.zeros(1, 4, 4, 2, dtype=torch.bool)
+    m[0, 3, 0, 1] = True
+    out = geometry.downsample_occupancy(m)
+    assert out.shape == (1, 2, 2, 1) and out.sum() == 1 and out[0, 1, 0, 0]
+    out = geometry.downsample_occupancy(m.to(torch.uint8), (4, 1, 2))  # any factor per axis, 0/1 input
+    assert out.shape == (1, 1, 4, 1) and out[0, 0].tolist() == [[True], [False], [False], [False]]

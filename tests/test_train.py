@@ -55,13 +55,6 @@ def test_epoch_sampler_is_a_function_of_position():
     assert [next(it) for _ in range(5)] == first[7:12]
 
 
-def test_downsample_occupancy():
-    m = torch.zeros(1, 4, 4, 2, dtype=torch.bool)
-    m[0, 3, 0, 1] = True
-    out = train.downsample_occupancy(m)
-    assert out.shape == (1, 2, 2, 1) and out.sum() == 1 and out[0, 1, 0, 0]
-
-
 def test_resume_continues_exactly(root, tmp_path):
     full = train.train(config(root, tmp_path / "full"), progress=False)
     part = config(root, tmp_path / "part")

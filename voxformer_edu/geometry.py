@@ -169,6 +169,22 @@ def voxelize(points, shape=GRID_SHAPE, voxel_size=VOXEL_SIZE, origin=VOX_ORIGIN)
     return grid
 
 
+def downsample_occupancy(occupied, factor=2):
+    """Occupancy on a coarser grid: a block of factor voxels per axis is occupied unless all
+    of them are empty (max-pooling). For a grid without ignored voxels this is the 1:2
+    target's rule (`kitti.downsample_target`); the model uses it to propose a coarse query
+    wherever any of its finer voxels is occupied.
+
+    Args:
+        occupied: bool (or 0/1) Tensor of shape (B, X, Y, Z).
+        factor: int or (fx, fy, fz) dividing X, Y, Z.
+
+    Returns:
+        bool Tensor of shape (B, X/fx, Y/fy, Z/fz).
+    """
+    return torch.nn.functional.max_pool3d((occupied != 0).float()[:, None], factor)[:, 0] > 0  # (B, X/f, Y/f, Z/f)
+
+
 def project_to_image(points, P2, Tr):
     """Project LiDAR-frame points into camera 2 with the full P2.
 

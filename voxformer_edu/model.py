@@ -252,10 +252,7 @@ class VoxFormer(nn.Module):
                 f"m_out must be (B, X, Y, Z) with X, Y, Z multiples of the query grid {(h, w, z)}, got {tuple(m_out.shape)}"
             )
         factor = tuple(n // g for n, g in zip(m_out.shape[1:], (h, w, z)))
-        occupied = m_out != 0  # (B, X, Y, Z)
-        if factor != (1, 1, 1):
-            occupied = F.max_pool3d(occupied.float()[:, None], factor)[:, 0] > 0  # (B, h, w, z)
-        return queries.propose(occupied)
+        return queries.propose(geometry.downsample_occupancy(m_out, factor))  # (B, h, w, z)
 
     def _prepare_inputs(self, images, P2, Tr, lidar_to_frame) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Shape checks; everything onto the model's device, the matrices in its dtype."""

@@ -573,7 +573,7 @@ def evaluate_stage1(model: torch.nn.Module, dataset: Dataset, batch_size: int = 
         batch = default_collate([dataset[i] for i in mine[start:start + batch_size]])
         m_out = predict_occupancy(model(batch["m_in"].to(device))).cpu()
         scores["m_out"].add_batch(m_out.to(torch.uint8), batch["target_1_2"])
-        scores["m_in"].add_batch(downsample_occupancy(batch["m_in"]).to(torch.uint8), batch["target_1_2"])
+        scores["m_in"].add_batch(geometry.downsample_occupancy(batch["m_in"]).to(torch.uint8), batch["target_1_2"])
     model.train(was_training)
     return {name: _all_reduce_metrics(s, world).compute() for name, s in scores.items()}
 
@@ -604,19 +604,6 @@ def evaluate_stage2(model: VoxFormer, dataset: Dataset, world: World | None = No
         scores.add_batch(pred.cpu(), batch["target"])
     model.train(was_training)
     return _all_reduce_metrics(scores, world).compute()
-
-
-def downsample_occupancy(m_in: torch.Tensor) -> torch.Tensor:
-    """M_in at 1:2 by the target's rule for a grid without ignored voxels: a 2x2x2 block is
-    occupied unless all 8 of its voxels are empty (max-pooling).
-
-    Args:
-        m_in: bool Tensor of shape (B, X, Y, Z).
-
-    Returns:
-        bool Tensor of shape (B, X/2, Y/2, Z/2).
-    """
-    return torch.nn.functional.max_pool3d(m_in.float()[:, None], 2)[:, 0] > 0  # (B, X/2, Y/2, Z/2)
 
 
 # ----------------------------------------------------------------------------------------
