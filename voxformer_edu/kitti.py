@@ -169,6 +169,16 @@ def _atomic_write(path: Path, payload: bytes) -> None:
     os.replace(tmp, path)
 
 
+def pack_bits(grid: np.ndarray) -> np.ndarray:
+    """A bool (or 0/1) grid as the bytes of a voxel file: bits MSB-first, x-major (uint8 (N/8,))."""
+    return np.packbits(np.asarray(grid).astype(np.uint8).reshape(-1))  # (X*Y*Z/8,)
+
+
+def unpack_bits(packed: np.ndarray, shape=GRID_SHAPE) -> np.ndarray:
+    """The inverse of `pack_bits`: bool array of shape (X, Y, Z)."""
+    return np.unpackbits(packed).astype(bool).reshape(shape)  # (X, Y, Z)
+
+
 def read_bin(path: str | os.PathLike, shape=GRID_SHAPE) -> np.ndarray:
     """Read a packed-bit voxel file (`.bin`, `.invalid`, `.occluded`, or stage-1 proposals).
 
@@ -186,7 +196,7 @@ def read_bin(path: str | os.PathLike, shape=GRID_SHAPE) -> np.ndarray:
         raise KittiFormatError(f"{path}: voxel file not found")
     packed = np.fromfile(path, dtype=np.uint8)
     _check_size(path, packed, int(np.prod(shape)) // 8, "packed bytes", shape)
-    return np.unpackbits(packed).astype(bool).reshape(shape)  # (X, Y, Z)
+    return unpack_bits(packed, shape)
 
 
 def write_bin(path: str | os.PathLike, grid: np.ndarray, shape=GRID_SHAPE) -> None:
@@ -196,7 +206,7 @@ def write_bin(path: str | os.PathLike, grid: np.ndarray, shape=GRID_SHAPE) -> No
         raise ValueError(f"write_bin({path}): grid has shape {grid.shape}, expected {tuple(shape)}")
     if not np.isin(grid, (0, 1)).all():
         raise ValueError(f"write_bin({path}): grid must hold only 0/1 or booleans")
-    _atomic_write(Path(path), np.packbits(grid.astype(np.uint8).reshape(-1)).tobytes())
+    _atomic_write(Path(path), pack_bits(grid).tobytes())
 
 
 def read_label(path: str | os.PathLike) -> np.ndarray:

@@ -416,7 +416,7 @@ class Stage2Frames(Dataset):
             packed = np.zeros((len(depth), PROPOSAL_BYTES), np.uint8)  # (n, 32768), this rank's rows filled
             mine = range(world.rank, len(depth), world.size)
             for i in tqdm(mine, desc="stage 1 -> M_out", unit="frame", disable=not progress):
-                packed[i] = np.packbits(occupancy_of(stage1, depth[i]).numpy().reshape(-1))
+                packed[i] = kitti.pack_bits(occupancy_of(stage1, depth[i]).numpy())
             self.packed = _sum_over_ranks(packed, world)  # every rank's rows, in every rank
 
     def __len__(self) -> int:
@@ -425,7 +425,7 @@ class Stage2Frames(Dataset):
     def __getitem__(self, i: int) -> dict:
         item = self.frames[i]
         if self.packed is not None:
-            item["m_out"] = np.unpackbits(self.packed[i]).astype(bool).reshape(QUERY_GRID)
+            item["m_out"] = kitti.unpack_bits(self.packed[i], QUERY_GRID)
         else:
             item["m_out"] = read_proposals(proposals_path(self.proposals_dir, item["sequence"], item["frame"]))
         return item
