@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from voxformer_edu import depth, kitti, queries, synth, train
+from voxformer_edu import kitti, queries, synth, train
 from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet, predict_occupancy
 
 
@@ -29,8 +29,7 @@ def ensure_validation(root: Path, sequence: str, frames: int, seed: int) -> None
     seq_dir = kitti.sequence_dir(root, sequence)
     if (seq_dir / "voxels").is_dir():
         return
-    synth.generate(root, 1, frames, seed, first_sequence=int(sequence))
-    depth.write_stereo_depth(seq_dir, kitti.labelled_frames(root, sequence))
+    synth.generate(root, 1, frames, seed, first_sequence=int(sequence), stereo=True)
 
 
 def rss_mb() -> float:

@@ -205,11 +205,8 @@ def test_bundled_sample_regenerates_bit_for_bit(tmp_path):
     (checked on its first frame, which the prefix-stable world makes independent of --frames)."""
     from pathlib import Path
 
-    from voxformer_edu import depth
-
     sample = kitti.sequence_dir(Path(__file__).resolve().parent.parent / "data_samples", 0)
-    seq = synth.generate_sequence(tmp_path, 0, 1, seed=0, progress=False)
-    depth.write_stereo_depth(seq, [0])
+    seq = synth.generate_sequence(tmp_path, 0, 1, seed=0, progress=False, stereo=True)
     for name in ("calib.txt", "image_2/000000.png", "image_3/000000.png", "depth/000000.npy",
                  "depth_true/000000.npy", "voxels/000000.label", "voxels/000000.invalid",
                  "voxels/000000.occluded", "voxels/000000.bin"):

@@ -12,13 +12,9 @@ from voxformer_edu.train import CLASS_WEIGHTS, TrainConfig
 
 
 def _synth(args) -> int:
-    from voxformer_edu import depth, kitti, synth
+    from voxformer_edu import synth
 
-    synth.generate(args.out, args.sequences, args.frames, args.seed, first_sequence=args.first)
-    if not args.no_stereo:
-        for seq in range(args.first, args.first + args.sequences):
-            seq_dir = kitti.sequence_dir(args.out, seq)
-            depth.write_stereo_depth(seq_dir, kitti.labelled_frames(args.out, seq))
+    synth.generate(args.out, args.sequences, args.frames, args.seed, first_sequence=args.first, stereo=not args.no_stereo)
     print(f"wrote {args.sequences} sequence(s) under {Path(args.out) / 'sequences'}")
     return 0
 

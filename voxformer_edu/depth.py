@@ -159,18 +159,3 @@ def error_by_distance(pred: np.ndarray, true: np.ndarray, edges=(0, 5, 10, 15, 2
     count = np.array([(bins == k).sum() for k in range(K)], dtype=np.int64)
     return (edges[:-1] + edges[1:]) / 2, error, count
 
-
-def write_stereo_depth(seq_dir, frames, config: StereoConfig | None = None, out_dir: str = "depth") -> None:
-    """Run `stereo_depth` on image_2/image_3 of `frames` and save SEQ_DIR/out_dir/NNNNNN.npy.
-
-    The maps keep the full image size (not the 370 x 1220 crop), as a stereo network's
-    output would; `kitti.read_depth` crops them on reading.
-    """
-    from voxformer_edu import kitti
-
-    calib = kitti.read_calib(seq_dir / "calib.txt")
-    for f in frames:
-        stem = kitti.frame_name(f)
-        left = kitti.read_image(seq_dir / "image_2" / f"{stem}.png", crop=False)
-        right = kitti.read_image(seq_dir / "image_3" / f"{stem}.png", crop=False)
-        kitti.write_depth(seq_dir / out_dir / f"{stem}.npy", stereo_depth(left, right, calib["P2"], calib["P3"], config))

@@ -72,6 +72,7 @@ import numpy as np
 from tqdm import tqdm
 
 from voxformer_edu import kitti
+from voxformer_edu.depth import stereo_depth
 from voxformer_edu.geometry import split_projection, voxelize
 
 # ----------------------------------------------------------------------------------------
@@ -2157,12 +2158,14 @@ def ground_truth(scene: Scene, frame: int, config: SynthConfig | None = None) ->
 
 
 def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, config: SynthConfig | None = None,
-                      progress: bool = True) -> Path:
+                      progress: bool = True, stereo: bool = False) -> Path:
     """Render one sequence into OUT/sequences/XX in SemanticKITTI's layout.
 
     Writes calib.txt (KITTI sequence 00), poses.txt, times.txt (0.1 s steps), every
     frame's image_2/ and image_3/ PNGs, and for every 5th frame (0, 5, 10, ...) the
-    voxels/ .bin .label .invalid .occluded files and depth_true/NNNNNN.npy.
+    voxels/ .bin .label .invalid .occluded files and depth_true/NNNNNN.npy (and, with
+    `stereo`, depth/NNNNNN.npy: `depth.stereo_depth` of the pair, standing in for the
+    depth maps of a stereo network).
 
     Args:
         out_root: path giving the dataset root (OUT); created if missing.
@@ -2171,16 +2174,18 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
         seed: int giving the dataset seed (the scene draws from (seed, sequence_id)).
         config: `SynthConfig`, default `SynthConfig()`.
         progress: show a tqdm progress bar.
+        stereo: also write the stereo depth of every labelled frame.
 
     Returns:
         Path of the sequence folder.
     """
     cfg = config or SynthConfig()
+    calib = calibration()
     if not 0 <= int(sequence_id) <= 99:
         raise ValueError(f"generate_sequence: sequence_id must lie in 0..99, got {sequence_id}")
     seq = kitti.sequence_dir(out_root, int(sequence_id))
     scene = make_scene(seed, sequence_id, n_frames, cfg)
-    kitti.write_calib(seq / "calib.txt", calibration())
+    kitti.write_calib(seq / "calib.txt", calib)
     kitti.write_poses(seq / "poses.txt", scene.camera_poses())
     times = "".join(f"{FRAME_DT * f:.6e}\n" for f in range(n_frames))
     (seq / "times.txt").write_text(times)
@@ -2196,11 +2201,13 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
             kitti.write_bin(seq / "voxels" / f"{name}.bin", gt.bin)
             kitti.write_bin(seq / "voxels" / f"{name}.invalid", gt.invalid)
             kitti.write_bin(seq / "voxels" / f"{name}.occluded", gt.occluded)
+            if stereo:  # on the pixels just written: PNG is lossless
+                kitti.write_depth(seq / "depth" / f"{name}.npy", stereo_depth(left, right, calib["P2"], calib["P3"]))
     return seq
 
 
 def generate(out_root, n_sequences: int, n_frames: int, seed: int, first_sequence: int = 0,
-             config: SynthConfig | None = None, progress: bool = True) -> list[Path]:
+             config: SynthConfig | None = None, progress: bool = True, stereo: bool = False) -> list[Path]:
     """Render sequences first_sequence .. first_sequence + n_sequences - 1 (see
     `generate_sequence`); each is seeded from (seed, its id), so any subset can be
     regenerated alone and comes out bit for bit the same.
@@ -2210,4 +2217,5 @@ def generate(out_root, n_sequences: int, n_frames: int, seed: int, first_sequenc
     """
     if n_sequences < 1 or n_frames < 1:
         raise ValueError(f"generate: n_sequences and n_frames must be >= 1, got {n_sequences}, {n_frames}")
-    return [generate_sequence(out_root, first_sequence + i, n_frames, seed, config, progress) for i in range(n_sequences)]
+    return [generate_sequence(out_root, first_sequence + i, n_frames, seed, config, progress, stereo)
+            for i in range(n_sequences)]
