@@ -6,8 +6,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from voxformer_edu import data, kitti
+from voxformer_edu.synth import calibration
 
-P2 = np.array([[718.856, 0, 607.1928, 45.38225], [0, 718.856, 185.2157, -0.1130887], [0, 0, 1, 0.003779761]])
+P2 = calibration()["P2"]  # KITTI odometry sequence 00
 
 
 @pytest.fixture()

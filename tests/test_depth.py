@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from voxformer_edu import depth
+from voxformer_edu.synth import calibration
 
-P2 = np.array([[718.856, 0, 607.1928, 45.38225], [0, 718.856, 185.2157, -0.1130887], [0, 0, 1, 0.003779761]])
-P3 = np.array([[718.856, 0, 607.1928, -337.2877], [0, 718.856, 185.2157, 2.369057], [0, 0, 1, 0.004915215]])
+CALIB = calibration()  # KITTI odometry sequence 00 (tests/test_synth.py checks every number)
+P2, P3 = CALIB["P2"], CALIB["P3"]
 
 
 def test_focal_baseline_of_sequence_00():

@@ -4,14 +4,7 @@ import numpy as np
 import pytest
 
 from voxformer_edu import kitti
-
-SEQ00 = {
-    "P0": [[718.856, 0, 607.1928, 0], [0, 718.856, 185.2157, 0], [0, 0, 1, 0]],
-    "P1": [[718.856, 0, 607.1928, -386.1448], [0, 718.856, 185.2157, 0], [0, 0, 1, 0]],
-    "P2": [[718.856, 0, 607.1928, 45.38225], [0, 718.856, 185.2157, -0.1130887], [0, 0, 1, 0.003779761]],
-    "P3": [[718.856, 0, 607.1928, -337.2877], [0, 718.856, 185.2157, 2.369057], [0, 0, 1, 0.004915215]],
-}
-
+from voxformer_edu.synth import calibration
 
 def random_grid(seed, p=0.3):
     return np.random.default_rng(seed).random(kitti.GRID_SHAPE) < p
@@ -114,7 +107,7 @@ def test_write_label_rejects_train_ids_by_mistake(tmp_path):
 
 
 def calib_dict():
-    calib = {k: np.array(v, dtype=np.float64) for k, v in SEQ00.items()}
+    calib = calibration()  # KITTI odometry sequence 00, with a Tr of our own below
     tr = np.eye(4)
     tr[:3, 3] = [0.1, -0.2, 0.3]
     calib["Tr"] = tr

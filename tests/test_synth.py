@@ -25,8 +25,19 @@ def _files(root):
 
 def test_calibration_is_kitti_sequence_00(tmp_path):
     calib = synth.calibration()
-    assert calib["P2"][0, 3] == 45.38225 and calib["P3"][0, 3] == -337.2877
-    assert calib["P1"][0, 3] == -386.1448 and calib["Tr"].shape == (4, 4)
+    # every number as published for KITTI odometry sequence 00 (DESIGN.md §3)
+    expected = {
+        "P0": [[718.856, 0, 607.1928, 0], [0, 718.856, 185.2157, 0], [0, 0, 1, 0]],
+        "P1": [[718.856, 0, 607.1928, -386.1448], [0, 718.856, 185.2157, 0], [0, 0, 1, 0]],
+        "P2": [[718.856, 0, 607.1928, 45.38225], [0, 718.856, 185.2157, -0.1130887], [0, 0, 1, 0.003779761]],
+        "P3": [[718.856, 0, 607.1928, -337.2877], [0, 718.856, 185.2157, 2.369057], [0, 0, 1, 0.004915215]],
+        "Tr": [[4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02],
+               [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
+               [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01],
+               [0, 0, 0, 1]],
+    }
+    for key, value in expected.items():
+        np.testing.assert_array_equal(calib[key], np.array(value), err_msg=key)
     kitti.write_calib(tmp_path / "calib.txt", calib)
     back = kitti.read_calib(tmp_path / "calib.txt")
     for key in kitti.CALIB_KEYS:

@@ -10,16 +10,10 @@ import pytest
 from rerun.chunk import RrdReader
 
 from voxformer_edu import geometry, kitti, record, viz
+from voxformer_edu.synth import calibration
 
-P2 = np.array([[718.856, 0, 607.1928, 45.38225], [0, 718.856, 185.2157, -0.1130887], [0, 0, 1, 0.003779761]])
-TR = np.eye(4)
-TR[:3] = np.array(
-    [
-        4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02,
-        -7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02,
-        9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01,
-    ]
-).reshape(3, 4)
+CALIB = calibration()  # KITTI odometry sequence 00 (tests/test_synth.py checks every number)
+P2, TR = CALIB["P2"], CALIB["Tr"]
 
 CAR, ROAD, VEGETATION = 1, 9, 15
 
