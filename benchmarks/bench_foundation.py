@@ -8,8 +8,6 @@ each notebook) and the stereo depth errors on a generated sequence. Prints Markd
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -20,21 +18,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from measure import machine
+
 from voxformer_edu import depth, geometry, kitti, synth
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {torch.__version__}"
 
 
 def timed(fn, repeats: int) -> list[float]:

@@ -11,15 +11,14 @@ The validation sequence is generated when missing (`voxformer-edu synth --out da
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import torch
+from measure import machine, peak_mb, reset_peak
 
 from voxformer_edu import kitti, queries, synth, train
 from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet, predict_occupancy
@@ -32,36 +31,22 @@ def ensure_validation(root: Path, sequence: str, frames: int, seed: int) -> None
     synth.generate(root, 1, frames, seed, first_sequence=int(sequence), stereo=True)
 
 
-def rss_mb() -> float:
-    """Resident memory of this process in MB (Linux /proc)."""
-    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
 def forward_cost(preset: str, threads: int, repeats: int) -> tuple[float, float]:
-    """Median forward time (s) of one 256x256x32 frame, and the most resident memory the
-    forward pass adds (MB), sampled every millisecond while it runs."""
+    """Median forward time (s) of one 256x256x32 frame, and the most resident memory a
+    forward pass adds (MB): the kernel's high-water mark over the resident set before it."""
     torch.set_num_threads(threads)
     net = OccupancyNet(getattr(OccupancyConfig, preset)()).eval()
     m_in = torch.rand(1, 256, 256, 32) < 0.02
-    times, peak, running = [], [0.0], threading.Event()
-
-    def sample(before: float) -> None:
-        while running.is_set():
-            peak[0] = max(peak[0], rss_mb() - before)
-            time.sleep(0.001)
-
+    times, added = [], []
     with torch.no_grad():
         net(m_in)  # warm-up
         for _ in range(repeats):
-            running.set()
-            sampler = threading.Thread(target=sample, args=(rss_mb(),))
-            sampler.start()
+            before = reset_peak()
             t0 = time.perf_counter()
             net(m_in)
             times.append(time.perf_counter() - t0)
-            running.clear()
-            sampler.join()
-    return statistics.median(times), peak[0]
+            added.append(peak_mb() - before)
+    return statistics.median(times), max(added)
 
 
 def main() -> None:
@@ -82,6 +67,7 @@ def main() -> None:
     frames = train.Stage1Frames(args.dataset, args.sequences, progress=False)
     scores = train.evaluate_stage1(model, frames)
 
+    print(f"Machine: {machine()}\n")
     print(f"Stage-1 completion at 1:2 (128 x 128 x 16) on sequence(s) {', '.join(args.sequences)}, "
           f"{len(frames)} labelled frames; checkpoint {args.checkpoint} ({state['step']} steps)\n")
     print("| range | M_in IoU | M_in precision | M_in recall | M_out IoU | M_out precision | M_out recall |")

@@ -20,11 +20,8 @@ the kernels differ, so compare the trend, not the absolute figures.
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import os
-import platform
-import re
 import resource
 import statistics
 import subprocess
@@ -34,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from measure import machine, peak_mb, reset_peak
 
 from voxformer_edu import geometry, losses, model, queries, train
 from voxformer_edu.attention import deformable_attention_core, deformable_attention_core_3d
@@ -50,38 +49,6 @@ IMAGE_FEATURES = (24, 77)  # F^2D of a 370 x 1220 image at stride 16
 PAPER_MEMORY = {"dense": 18.5, "random 90 %": 18.2, "random 50 %": 16.3, "random 10 %": 14.4, "occupancy": 14.6}
 PAPER_PARAMETERS = 57.90e6  # Table 7, 1/16 features
 DOES_NOT_FIT = "does not fit"
-
-
-# ----------------------------------------------------------------------------------------
-# Memory, read from /proc
-
-
-def _status_mb(key: str) -> float:
-    text = Path("/proc/self/status").read_text()
-    return int(re.search(rf"^{key}:\s+(\d+) kB", text, re.M).group(1)) / 1024
-
-
-def reset_peak() -> float:
-    """Forget the peak resident set so far; return the resident set now (MB)."""
-    gc.collect()
-    Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current VmRSS
-    return _status_mb("VmRSS")
-
-
-def peak_mb() -> float:
-    """Peak resident set since the last `reset_peak` (MB)."""
-    return _status_mb("VmHWM")
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            cpu = line.split(":", 1)[1].strip()
-            break
-    ram = int(re.search(r"MemTotal:\s+(\d+) kB", Path("/proc/meminfo").read_text()).group(1)) / 2**20
-    return (f"{cpu}, {len(os.sched_getaffinity(0))} cores, {ram:.0f} GiB RAM, Python {platform.python_version()}, "
-            f"torch {torch.__version__}")
 
 
 # ----------------------------------------------------------------------------------------
