@@ -58,23 +58,25 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=STAGE1_CHE
     occupancy_net = train.load_model(stage1_checkpoint)
     sample_root, out_dir = Path(sample_root), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    dataset = SemanticKittiSSC(sample_root, [sequence], depth_dir=None)
-    if len(dataset) == 0:
-        raise kitti.KittiFormatError(f"{kitti.sequence_dir(sample_root, sequence)}: no labelled frames")
+    dataset = SemanticKittiSSC(sample_root, [sequence], depth_dir=None, images=False)  # images read below, whole
     seq_dir = kitti.sequence_dir(sample_root, sequence)
-    P3 = kitti.read_calib(seq_dir / "calib.txt")["P3"]
+    if len(dataset) == 0:
+        raise kitti.KittiFormatError(f"{seq_dir}: no labelled frames")
+    P3 = dataset.calib[seq_dir.name]["P3"]
+    H, W = kitti.IMAGE_CROP
     scores = {"m_in": metrics.RangeMetrics(), "m_out": metrics.RangeMetrics()}
     rrd = out_dir / "demo.rrd"
     with record.Recorder(rrd) as rec:
         for i in tqdm(range(len(dataset)), desc="demo", unit="frame"):
             item = dataset[i]
-            frame, image, target = item["frame"], item["images"][0], item["target"]
+            frame, target = item["frame"], item["target"]
             P2, Tr = item["P2"], item["Tr"]
             # 1. stereo depth (cam2 | cam3, full images, then the paper's crop)
             stem = kitti.frame_name(frame)
             left = kitti.read_image(seq_dir / "image_2" / f"{stem}.png", crop=False)
             right = kitti.read_image(seq_dir / "image_3" / f"{stem}.png", crop=False)
-            stereo = depth.stereo_depth(left, right, P2, P3)[: image.shape[0], : image.shape[1]]
+            image = np.ascontiguousarray(left[:H, :W])
+            stereo = depth.stereo_depth(left, right, P2, P3)[:H, :W]
             # 2. Eq. 1: the pseudo point cloud in the LiDAR frame -> 3. M_in
             points = geometry.depth_to_lidar(stereo, P2, Tr)
             m_in = geometry.voxelize(points)
