@@ -85,6 +85,16 @@ def test_same_seed_same_bytes_other_seed_differs(dataset, tmp_path):
         assert other[name] != first[name]
 
 
+def test_labelled_only_writes_the_labelled_frames_of_a_full_sequence(tmp_path):
+    synth.generate(tmp_path / "full", 1, 6, seed=4, first_sequence=3, config=CFG, progress=False)
+    synth.generate(tmp_path / "part", 1, 6, seed=4, first_sequence=3, config=CFG, progress=False, labelled_only=True)
+    full, part = _files(tmp_path / "full"), _files(tmp_path / "part")
+    assert sorted(n for n in part if n.startswith("image_2/")) == ["image_2/000000.png", "image_2/000005.png"]
+    assert set(part) < set(full)
+    assert all(part[name] == full[name] for name in part)
+    assert "voxels/000005.label" in part and "image_3/000004.png" not in part
+
+
 def test_ground_truth_sanity(dataset):
     seq = kitti.sequence_dir(dataset, 3)
     label = kitti.read_label(seq / "voxels/000000.label")

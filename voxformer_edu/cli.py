@@ -14,7 +14,8 @@ from voxformer_edu.train import CLASS_WEIGHTS, TrainConfig
 def _synth(args) -> int:
     from voxformer_edu import synth
 
-    synth.generate(args.out, args.sequences, args.frames, args.seed, first_sequence=args.first, stereo=not args.no_stereo)
+    synth.generate(args.out, args.sequences, args.frames, args.seed, first_sequence=args.first, stereo=not args.no_stereo,
+                   labelled_only=args.labelled_only)
     print(f"wrote {args.sequences} sequence(s) under {Path(args.out) / 'sequences'}")
     return 0
 
@@ -42,7 +43,7 @@ def _train(args) -> int:
         "warmup_steps": args.warmup_steps, "pos_weight": args.pos_weight, "seed": args.seed,
         "checkpoint_every": args.checkpoint_every, "val_every": args.val_every, "out": args.out,
         "temporal": args.temporal, "stage1_checkpoint": args.stage1_checkpoint, "proposals_dir": args.proposals,
-        "class_weights": args.class_weights, "pretrained": args.pretrained,
+        "class_weights": args.class_weights, "pretrained": args.pretrained, "semantic": args.semantic,
     }
     preset = train.TrainConfig.tiny if args.preset == "tiny" else train.TrainConfig.paper
     cfg = preset(**{k: v for k, v in given.items() if v is not None})
@@ -96,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed; sequence XX is drawn from (seed, XX)")
     p.add_argument("--first", type=int, default=0, help="id of the first sequence")
     p.add_argument("--no-stereo", action="store_true", help="skip the stereo depth maps (depth/NNNNNN.npy)")
+    p.add_argument("--labelled-only", action="store_true",
+                   help="render only the labelled frames (enough for stage 1 and VoxFormer-S, not for -T)")
     p.set_defaults(func=_synth)
 
     p = sub.add_parser("train", help="train a stage on a SemanticKITTI-layout dataset (torchrun: several processes)",
@@ -119,11 +122,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=int, default=None, help=f"steps between checkpoints ({d.checkpoint_every})")
     p.add_argument("--val-every", type=int, default=None, help=f"steps between validations ({d.val_every})")
     p.add_argument("--out", default=None, help=f"folder for checkpoint.pt (resumable) and model.pt ({d.out})")
+    p.add_argument("--semantic", action="store_true", default=None,
+                   help="stage 1: a 20-class head trained with stage 2's loss, the LMSCNet* baseline")
     p.add_argument("--temporal", action="store_true", default=None, help="stage 2: VoxFormer-T (5 images) instead of -S")
     p.add_argument("--stage1-checkpoint", default=None, help="stage 2: stage-1 model.pt giving M_out from the depth maps")
     p.add_argument("--proposals", default=None, help="stage 2: root of sequences/XX/proposals/ (from predict --stage 1)")
     p.add_argument("--class-weights", default=None, choices=list(CLASS_WEIGHTS),
-                   help="stage 2: Eq. 6's weights from SemanticKITTI's table or the training targets "
+                   help="stage 2 and --semantic: Eq. 6's weights from SemanticKITTI's table or the training targets "
                    "(tiny: dataset, paper: semantickitti)")
     p.add_argument("--pretrained", default=None, help="stage 2, paper: local torchvision ResNet-50 weights (.pth)")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: CUDA when available; torchrun: LOCAL_RANK)")
@@ -134,7 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("predict", help="export stage 1's proposals or stage 2's benchmark predictions")
     p.add_argument("--stage", type=int, required=True, choices=[1, 2],
                    help="1: M_out to OUT/sequences/XX/proposals/NNNNNN.bin (packed bits, 128x128x16); "
-                   "2: raw-id labels to OUT/sequences/XX/predictions/NNNNNN.label")
+                   "2: raw-id labels to OUT/sequences/XX/predictions/NNNNNN.label (from VoxFormer, or from "
+                   "a --semantic stage-1 checkpoint)")
     p.add_argument("--checkpoint", required=True, help="model.pt of that stage")
     p.add_argument("--dataset", required=True, help="dataset root (ROOT/sequences/XX/...)")
     p.add_argument("--sequences", nargs="+", required=True, help="sequence ids")

@@ -2158,7 +2158,7 @@ def ground_truth(scene: Scene, frame: int, config: SynthConfig | None = None) ->
 
 
 def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, config: SynthConfig | None = None,
-                      progress: bool = True, stereo: bool = False) -> Path:
+                      progress: bool = True, stereo: bool = False, labelled_only: bool = False) -> Path:
     """Render one sequence into OUT/sequences/XX in SemanticKITTI's layout.
 
     Writes calib.txt (KITTI sequence 00), poses.txt, times.txt (0.1 s steps), every
@@ -2175,6 +2175,8 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
         config: `SynthConfig`, default `SynthConfig()`.
         progress: show a tqdm progress bar.
         stereo: also write the stereo depth of every labelled frame.
+        labelled_only: render only the labelled frames (every 5th), the same bytes as in a
+            full sequence: enough for stage 1 and VoxFormer-S, not for VoxFormer-T.
 
     Returns:
         Path of the sequence folder.
@@ -2189,7 +2191,8 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
     kitti.write_poses(seq / "poses.txt", scene.camera_poses())
     times = "".join(f"{FRAME_DT * f:.6e}\n" for f in range(n_frames))
     (seq / "times.txt").write_text(times)
-    for f in tqdm(range(n_frames), desc=f"sequence {int(sequence_id):02d}", disable=not progress, unit="frame"):
+    rendered = range(0, n_frames, kitti.LABELLED_EVERY if labelled_only else 1)
+    for f in tqdm(rendered, desc=f"sequence {int(sequence_id):02d}", disable=not progress, unit="frame"):
         name = kitti.frame_name(f)
         left, right, depth = render_frame(scene, f, cfg)
         kitti.write_image(seq / "image_2" / f"{name}.png", left)
@@ -2207,7 +2210,8 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
 
 
 def generate(out_root, n_sequences: int, n_frames: int, seed: int, first_sequence: int = 0,
-             config: SynthConfig | None = None, progress: bool = True, stereo: bool = False) -> list[Path]:
+             config: SynthConfig | None = None, progress: bool = True, stereo: bool = False,
+             labelled_only: bool = False) -> list[Path]:
     """Render sequences first_sequence .. first_sequence + n_sequences - 1 (see
     `generate_sequence`); each is seeded from (seed, its id), so any subset can be
     regenerated alone and comes out bit for bit the same.
@@ -2217,5 +2221,5 @@ def generate(out_root, n_sequences: int, n_frames: int, seed: int, first_sequenc
     """
     if n_sequences < 1 or n_frames < 1:
         raise ValueError(f"generate: n_sequences and n_frames must be >= 1, got {n_sequences}, {n_frames}")
-    return [generate_sequence(out_root, first_sequence + i, n_frames, seed, config, progress, stereo)
+    return [generate_sequence(out_root, first_sequence + i, n_frames, seed, config, progress, stereo, labelled_only)
             for i in range(n_sequences)]
