@@ -186,14 +186,38 @@ def test_zero_proposals_are_all_mask_tokens(tiny_s):
 
 @pytest.mark.parametrize("ijk, seen", [((20, 32, 2), True), ((0, 0, 2), False)])
 def test_only_proposals_in_view_read_the_image(tiny_s, ijk, seen):
-    # (20, 32, 2): centre (16.4, 0.4, -0.4) m, straight ahead of the camera;
-    # (0, 0, 2): centre (0.4, -25.2, -0.4) m, beside the car, outside the camera's view
+    # (20, 32, 2): centre (16.4, 0.4, 0.0) m, straight ahead of the camera;
+    # (0, 0, 2): centre (0.4, -25.2, 0.0) m, beside the car, outside the camera's view
     images, P2, Tr, l2f = inputs(tiny_s.config, B=1)
     m_out = torch.zeros(1, 64, 64, 8, dtype=torch.bool)
     m_out[(0, *ijk)] = True
     before = tiny_s(images, P2, Tr, l2f, m_out)
     after = tiny_s(255 - images, P2, Tr, l2f, m_out)
     assert torch.allclose(before, after) != seen
+
+
+def test_attention_samples_start_on_the_ring_around_the_projected_centre(tiny_s):
+    """At initialisation the first cross-attention layer samples point i of head h at
+    (i + 1) feature-map pixels from the reference point P(p, t), in direction 2πh/M, with
+    uniform weights; the reference is the voxel centre through P2 · Tr (float64 here)."""
+    images, P2, Tr, l2f = inputs(tiny_s.config, B=1)
+    m_out = torch.zeros(1, 64, 64, 8, dtype=torch.bool)
+    m_out[0, 20, 32, 2] = m_out[0, 0, 0, 2] = True  # ahead of the camera; beside the car, unseen
+    out = tiny_s.attention_samples(images, P2, Tr, l2f, m_out)
+    c = tiny_s.config
+    assert out["pixels"].shape == (1, 1, 2, c.heads, 1, c.points, 2) and out["hit"].tolist() == [[[False, True]]]
+    centre = out["centres"][0, 1].double()  # index order: (0, 0, 2) first, then (20, 32, 2)
+    assert torch.allclose(centre, torch.tensor([16.4, 0.4, 0.0], dtype=torch.float64), atol=1e-5)
+    cam = P2[0].double() @ Tr[0].double() @ torch.cat([centre, torch.ones(1, dtype=torch.float64)])
+    reference = cam[:2] / cam[2]  # (u, v) pixels
+    H, W = IMAGE_HW
+    Hf, Wf = -(-H // 16), -(-W // 16)  # the stride-16 feature map
+    for h in range(c.heads):
+        angle = 2 * np.pi * h / c.heads
+        for i in range(c.points):
+            expected = reference + (i + 1) * torch.tensor([np.cos(angle) * W / Wf, np.sin(angle) * H / Hf])
+            assert torch.allclose(out["pixels"][0, 0, 1, h, 0, i].double(), expected, atol=1e-3)
+    assert torch.allclose(out["weights"], torch.full_like(out["weights"], 1 / c.points))
 
 
 def test_dense_proposals(tiny_s):

@@ -254,6 +254,8 @@ def recording(tmp_path_factory):
         rec.log_voxels("world/m_in", prediction > 0, voxel_size=0.4)
         rec.log_voxels("world/ground_truth", prediction, show_ignored=True)
         rec.log_voxels("world/errors", prediction, color=(230, 30, 30))
+        rec.log_image_points("world/camera/image/attention", [[1.0, 2.0], [3.5, 4.0]], colors=np.array([9, 8, 7], np.uint8),
+                             radii=np.array([0.5, 1.5]))
     return path, prediction
 
 
@@ -287,6 +289,10 @@ def test_recording_boxes_match_the_grid(recording):
     assert len(component_values(path, "world/errors", "Boxes3D:class_ids")) == n_car
     ids = component_values(path, "world/ground_truth", "Boxes3D:class_ids")
     assert len(ids) == n_all and ids.count(kitti.IGNORE) == n_all - n_car
+    # image points: P2's pixel centres (i) become rerun's (i + 0.5)
+    np.testing.assert_allclose(component_values(path, "world/camera/image/attention", "Points2D:positions"),
+                               [[1.5, 2.5], [4.0, 4.5]])
+    assert component_values(path, "world/camera/image/attention", "Points2D:radii") == [0.5, 1.5]
 
 
 def test_recording_frame_timeline(recording):
@@ -339,6 +345,8 @@ def test_recorder_rejects_bad_input(tmp_path):
             rec.log_voxels("world/prediction", np.ones((128, 128, 16), dtype=bool), color=(1, 2))
         with pytest.raises(ValueError, match="class_ids must have shape"):
             rec.log_points("world/points", np.zeros((5, 3)), class_ids=np.zeros(4))
+        with pytest.raises(ValueError, match=r"uv must have shape \(N, 2\)"):
+            rec.log_image_points("world/camera/image/a", np.zeros((5, 3)))
     with pytest.raises(RuntimeError, match="closed"):
         rec.log_points("world/points", np.zeros((5, 3)))
     assert "world/prediction" not in record.read_entities(tmp_path / "bad.rrd")

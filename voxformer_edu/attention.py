@@ -280,32 +280,16 @@ class DeformableCrossAttention(nn.Module):
         B, Np, d = query.shape
         T = lidar_to_frame.shape[1]
         M, L, P = self.heads, self.levels, self.points
-        if d != self.d or len(features) != L:
-            raise ValueError(
-                f"expected query (B, Np, {self.d}) and {L} feature levels, got {tuple(query.shape)} and {len(features)}"
-            )
+        if len(features) != L:
+            raise ValueError(f"expected {L} feature levels, got {len(features)}")
         for f in features:
             if f.dim() != 5 or f.shape[:3] != (B, T, d):
                 raise ValueError(f"every feature level must be (B={B}, T={T}, d={d}, H_l, W_l), got {tuple(f.shape)}")
-        if mask is not None and mask.shape != (B, Np):
-            raise ValueError(f"mask must be (B, Np) = ({B}, {Np}), got {tuple(mask.shape)}")
-
-        # 1. Reference points P(p, t) in every frame; a view counts if the point hits it.
-        reference, hit = project_reference_points(reference_points, P2, Tr, lidar_to_frame, image_hw)  # (B, T, Np, 2), (B, T, Np)
-        if mask is not None:
-            hit = hit & mask[:, None, :]  # padding hits nothing
-        reference = torch.where(hit[..., None], reference.to(query.dtype), 0.5)  # park the misses mid-image; step 5 drops them
-
-        # 2. Offsets from the query, in pixels of each level, normalised by its size.
-        q = query if query_pos is None else query + query_pos
         shapes = torch.tensor([tuple(f.shape[-2:]) for f in features], device=query.device)  # (L, 2) as (H, W)
-        level_wh = shapes.flip(1).to(query.dtype)  # (L, 2) as (W, H)
-        offsets = self.sampling_offsets(q).view(B, 1, Np, M, L, P, 2)  # (B, 1, Np, M, L, P, 2)
-        locations = reference[:, :, :, None, None, None, :] + offsets / level_wh[:, None, :]  # (B, T, Np, M, L, P, 2)
 
-        # 3. Attention weights: softmax over the L·P samples of each head.
-        weights = self.attention_weights(q).view(B, Np, M, L * P).softmax(-1)  # (B, Np, M, L·P)
-        weights = weights.view(B, 1, Np, M, L, P).expand(B, T, Np, M, L, P)  # (B, T, Np, M, L, P)
+        # 1-3. Reference points, sampling locations and attention weights in every frame.
+        locations, weights, hit = self.sampling(query, query_pos, reference_points, shapes, P2, Tr, lidar_to_frame,
+                                                image_hw, mask)  # (B, T, Np, M, L, P, 2), (B, T, Np, M, L, P), (B, T, Np)
 
         # 4. Values of every frame, then Eq. 3 in all frames at once.
         value = torch.cat([f.flatten(3) for f in features], dim=3)  # (B, T, d, S)
@@ -326,6 +310,58 @@ class DeformableCrossAttention(nn.Module):
 
         # 6. Output projection; a proposal seen by no frame (or padding) gets no update.
         return torch.where((n_views > 0)[..., None], self.output_proj(mean), 0.0)
+
+    def sampling(
+        self,
+        query: Tensor,
+        query_pos: Tensor | None,
+        reference_points: Tensor,
+        spatial_shapes: Tensor,
+        P2: Tensor,
+        Tr: Tensor,
+        lidar_to_frame: Tensor,
+        image_hw: tuple[int, int],
+        mask: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Where each proposal samples the images, and with which weights (steps 1-3 of
+        `forward`; arguments as there, with the features' (H_l, W_l) in `spatial_shapes`,
+        an integer Tensor (L, 2)).
+
+        Returns:
+            locations: Tensor of shape (B, T, Np, M, L, P, 2) giving P(p, t) + δp as
+                normalised (x, y) image coordinates (multiply by (W, H) for pixels); a
+                missed view's reference is parked at the image centre.
+            weights: Tensor of shape (B, T, Np, M, L, P) giving A, a softmax over the
+                L·P samples of each head (the same in every frame).
+            hit: bool Tensor of shape (B, T, Np): the views that count (padding hits none).
+        """
+        B, Np, d = query.shape
+        T = lidar_to_frame.shape[1]
+        M, L, P = self.heads, self.levels, self.points
+        if d != self.d or tuple(spatial_shapes.shape) != (L, 2):
+            raise ValueError(
+                f"expected query (B, Np, {self.d}) and {L} feature levels, got {tuple(query.shape)} and "
+                f"spatial_shapes {tuple(spatial_shapes.shape)}"
+            )
+        if mask is not None and mask.shape != (B, Np):
+            raise ValueError(f"mask must be (B, Np) = ({B}, {Np}), got {tuple(mask.shape)}")
+
+        # 1. Reference points P(p, t) in every frame; a view counts if the point hits it.
+        reference, hit = project_reference_points(reference_points, P2, Tr, lidar_to_frame, image_hw)  # (B, T, Np, 2), (B, T, Np)
+        if mask is not None:
+            hit = hit & mask[:, None, :]  # padding hits nothing
+        reference = torch.where(hit[..., None], reference.to(query.dtype), 0.5)  # park the misses mid-image; step 5 drops them
+
+        # 2. Offsets from the query, in pixels of each level, normalised by its size.
+        q = query if query_pos is None else query + query_pos
+        level_wh = spatial_shapes.flip(1).to(query.dtype)  # (L, 2) as (W, H)
+        offsets = self.sampling_offsets(q).view(B, 1, Np, M, L, P, 2)  # (B, 1, Np, M, L, P, 2)
+        locations = reference[:, :, :, None, None, None, :] + offsets / level_wh[:, None, :]  # (B, T, Np, M, L, P, 2)
+
+        # 3. Attention weights: softmax over the L·P samples of each head.
+        weights = self.attention_weights(q).view(B, Np, M, L * P).softmax(-1)  # (B, Np, M, L·P)
+        weights = weights.view(B, 1, Np, M, L, P).expand(B, T, Np, M, L, P)  # (B, T, Np, M, L, P)
+        return locations, weights, hit
 
 
 # ----------------------------------------------------------------------------------------

@@ -320,6 +320,38 @@ class VoxFormer(nn.Module):
         return self.head(voxels, grid)  # (B, n_classes, X, Y, Z)
 
     @torch.no_grad()
+    def attention_samples(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor,
+                          m_out: Tensor | Proposals) -> dict[str, Tensor]:
+        """Where the first cross-attention layer (Eq. 4) samples the images, for figures and
+        recordings: steps 1-2 of `forward`, then `DeformableCrossAttention.sampling`.
+
+        Arguments as in `forward`; runs without gradients in the model's current mode.
+
+        Returns:
+            dict of
+            "centres": (B, Np, 3) the proposals' voxel centres, metres, current LiDAR frame;
+            "mask": bool (B, Np), True for real proposals (False: padding);
+            "pixels": (B, T, Np, M, 1, P, 2) the sampling points p + δp as pixel
+                coordinates (u, v) of each frame, in P2's convention (pixel i's centre at i);
+            "weights": (B, T, Np, M, 1, P) their attention weights (each head sums to 1);
+            "hit": bool (B, T, Np), the views a proposal projects into.
+        """
+        images, P2, Tr, lidar_to_frame = self._prepare_inputs(images, P2, Tr, lidar_to_frame)
+        H, W = images.shape[2:4]
+        # 1. Image features F^2D, for their sizes.
+        features = self.image_features(images)  # (B, T, d, Hf, Wf)
+        # 2. Query proposals, embeddings, centres.
+        proposals = self.propose(m_out)
+        x, pos = self.queries(proposals)  # (B, Np, d), (B, Np, d)
+        centres = self.voxel_centres[proposals.index]  # (B, Np, 3)
+        # 3. The first layer's sampling locations, normalised -> pixels (`geometry.normalize_pixels` inverted).
+        shapes = torch.tensor([tuple(features.shape[-2:])], device=x.device)  # (1, 2) as (Hf, Wf)
+        locations, weights, hit = self.cross_layers[0].attn.sampling(
+            x, pos, centres, shapes, P2, Tr, lidar_to_frame, (H, W), proposals.mask)
+        pixels = locations * torch.tensor([W, H], dtype=locations.dtype, device=locations.device) - 0.5  # (B, T, Np, M, 1, P, 2)
+        return {"centres": centres, "mask": proposals.mask, "pixels": pixels, "weights": weights, "hit": hit}
+
+    @torch.no_grad()
     def predict(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor, m_out: Tensor | Proposals) -> Tensor:
         """Train ids on the benchmark grid, whatever the output grid of the preset.
 

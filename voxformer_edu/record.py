@@ -9,6 +9,7 @@ grid. Entity paths are the caller's choice; a typical set is::
     world/pseudo_points    the pseudo point cloud from depth (paper Eq. 1)
     world/m_in, world/m_out  stage-1 occupancy before and after correction (§3.3)
     world/proposals        the voxel queries kept by the proposal (Eq. 2)
+    world/attention        a few queries; their image samples on world/camera/image/attention (Eq. 4)
     world/prediction       stage-2 output; world/ground_truth; world/errors
 
 An AnnotationContext on "world" gives each class id its SemanticKITTI name and colour
@@ -153,6 +154,23 @@ class Recorder:
                 raise ValueError(f"class_ids must have shape ({N},), one per point, got {class_ids.shape}")
             class_ids = class_ids.astype(np.uint16)
         self._log(entity, rr.Points3D(points, colors=colors, class_ids=class_ids, radii=radii))
+
+    def log_image_points(self, entity: str, uv, colors=None, radii=1.0) -> None:
+        """Log 2D points on a camera's image, e.g. "world/camera/image/attention".
+
+        Args:
+            entity: entity path under a camera's image (`log_camera`'s `entity/image`).
+            uv: float array of shape (N, 2) giving pixel coordinates (u, v) in P2's
+                convention (pixel i's centre at i); rerun's pixel centres sit at i + 0.5.
+            colors: optional uint8 array of shape (N, 3) or (3,) giving RGB.
+            radii: radius in pixels, one for all or an array of shape (N,).
+        """
+        uv = np.asarray(uv, dtype=np.float32)
+        if uv.ndim != 2 or uv.shape[1] != 2:
+            raise ValueError(f"uv must have shape (N, 2), got {uv.shape}")
+        if colors is not None and (np.asarray(colors).dtype != np.uint8 or np.shape(colors) not in ((len(uv), 3), (3,))):
+            raise ValueError(f"colors must be uint8 of shape ({len(uv)}, 3) or (3,), got {np.shape(colors)}")
+        self._log(entity, rr.Points2D(uv + 0.5, colors=colors, radii=radii))
 
     def log_voxels(self, entity: str, grid, voxel_size=None, origin=VOX_ORIGIN, show_ignored: bool = False,
                    color=None) -> None:
