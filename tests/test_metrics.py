@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import kitti
+from voxformer_edu import kitti, metrics
 from voxformer_edu.metrics import (
     RANGES,
     RangeMetrics,
@@ -331,3 +331,15 @@ def test_evaluate_sequence_without_frames(tmp_path):
     (tmp_path / "sequences/08/voxels").mkdir(parents=True)
     with pytest.raises(kitti.KittiFormatError, match="no NNNNNN.label"):
         evaluate_predictions(tmp_path, tmp_path, ["08"])
+
+
+def test_paper_table1_rows_are_consistent():
+    """The transcribed Table 1: 19 classes per row, and each mIoU is the mean of its row
+    (to the paper's rounding) for the rows the project compares with."""
+    for method in ("VoxFormer-T", "VoxFormer-S", "LMSCNet*", "SSCNet*"):
+        for r in (12.8, 25.6, 51.2):
+            row = metrics.PAPER_TABLE1[method][r]
+            assert len(row["iou_per_class"]) == 19
+            assert abs(np.mean(row["iou_per_class"]) - row["miou"]) < 0.01, (method, r)
+    assert metrics.PAPER_TABLE1["VoxFormer-S"][51.2]["iou"] == 44.02
+    assert metrics.PAPER_TABLE1["LMSCNet*"][12.8]["iou_per_class"][0] == 42.99  # car
