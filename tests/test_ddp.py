@@ -165,7 +165,7 @@ def test_ddp_stage2_resumes_exactly_with_replicas_in_sync(tmp_path):
     assert len(val) == 1
     model = train.load_model(tmp_path / "full" / "model.pt")
     frames = train.Stage2Frames(SAMPLE, ["00"], stage1=train.load_model(STAGE1), progress=False)
-    direct = train.evaluate_stage2(model, frames)
+    direct = train.evaluate_ssc(model, frames)
     for r, scores in val[0].items():
         for k, v in scores.items():
             assert v == pytest.approx(direct[float(r)][k], abs=1e-4), (r, k)

@@ -87,3 +87,37 @@ def test_predict_errors_are_messages(proposals, stage2, tmp_path, capsys):
     assert cli.main(["predict", "--stage", "2", "--checkpoint", str(stage2), "--proposals", str(tmp_path / "none"), *args]) == 2
     err = capsys.readouterr().err
     assert "none/sequences/00/proposals/000000.bin: proposals file not found" in err and "Traceback" not in err
+
+
+def test_lmscnet_baseline_predicts_labels_from_depth(tmp_path, capsys):
+    """The semantic stage-1 network (LMSCNet*): trained through the CLI, exported as raw-id
+    labels from the depth maps alone, scored by `evaluate` like VoxFormer."""
+    out = tmp_path / "lmscnet"
+    assert cli.main(["train", "--stage", "1", "--semantic", "--dataset", str(SAMPLE), "--train-sequences", "00",
+                     "--steps", "2", "--warmup-steps", "1", "--lr", "1e-3", "--out", str(out), "--device", "cpu"]) == 0
+    checkpoint = out / "model.pt"
+    assert cli.main(["predict", "--stage", "2", "--checkpoint", str(checkpoint), "--dataset", str(SAMPLE),
+                     "--sequences", "00", "--out", str(tmp_path / "pred"), "--device", "cpu"]) == 0
+    capsys.readouterr()
+    assert cli.main(["evaluate", "--dataset", str(SAMPLE), "--predictions", str(tmp_path / "pred"),
+                     "--sequences", "00", "--json"]) == 0
+    scored = json.loads(capsys.readouterr().out)
+
+    # the reference: argmax of the 1:2 logits, each voxel repeated over its 2 x 2 x 2 block
+    net = train.load_model(checkpoint, 1)
+    frames = train.Stage1Frames(SAMPLE, ["00"], progress=False, full_target=True)
+    direct = metrics.RangeMetrics()
+    for i in range(len(frames)):
+        with torch.no_grad():
+            coarse = net(torch.from_numpy(frames[i]["m_in"])[None])[0].argmax(0).numpy()  # (128, 128, 16)
+        labels = coarse.repeat(2, 0).repeat(2, 1).repeat(2, 2)  # (256, 256, 32)
+        path = tmp_path / "pred" / "sequences" / "00" / "predictions" / f"{5 * i:06d}.label"  # frames 0 and 5
+        assert np.array_equal(kitti.read_label(path), kitti.train_to_raw(labels))
+        direct.add_batch(labels, frames[i]["target"])
+    assert scored == metrics.results_to_json(direct.compute())
+    assert train.evaluate_ssc(net, frames)[51.2]["miou"] == pytest.approx(scored["miou"])
+
+    # it gives no M_out
+    assert cli.main(["predict", "--stage", "1", "--checkpoint", str(checkpoint), "--dataset", str(SAMPLE),
+                     "--sequences", "00", "--out", str(tmp_path / "p1")]) == 2
+    assert "predicts classes, not M_out" in capsys.readouterr().err

@@ -94,6 +94,17 @@ def test_evaluate_stage1_scores_m_in_and_m_out(root):
     scores = train.evaluate_stage1(train.build_model(config(root, "unused")), frames)
     assert set(scores) == {"m_out", "m_in"} and set(scores["m_in"]) == {12.8, 25.6, 51.2}
     assert 0 < scores["m_in"][51.2]["precision"] <= 1
+    # with the full targets, M_in is also scored on the benchmark grid: by hand here
+    full = train.Stage1Frames(root, ["01"], progress=False, full_target=True)
+    scores = train.evaluate_stage1(train.build_model(config(root, "unused")), full)
+    tp = fp = fn = 0
+    for item in full:
+        evaluated = item["target"] != kitti.IGNORE
+        truth = evaluated & (item["target"] > 0)
+        tp += (item["m_in"] & truth).sum()
+        fp += (item["m_in"] & evaluated & ~truth).sum()
+        fn += (~item["m_in"] & truth).sum()
+    assert scores["m_in_full"][51.2]["iou"] == pytest.approx(tp / (tp + fp + fn))
 
 
 def test_bad_checkpoint_is_named(tmp_path):
@@ -102,3 +113,18 @@ def test_bad_checkpoint_is_named(tmp_path):
         train.load_checkpoint(tmp_path / "checkpoint.pt")
     with pytest.raises(FileNotFoundError, match="checkpoint not found"):
         train.load_checkpoint(tmp_path / "none.pt")
+
+
+def test_semantic_stage1_trains_with_stage2_loss_and_validates_per_class(root, tmp_path):
+    """LMSCNet*: Θ_occ with 20 logits, stage 2's loss, validation on the benchmark grid."""
+    cfg = config(root, tmp_path, semantic=True, steps=20, lr=3e-3, warmup_steps=1, val_every=20, checkpoint_every=100)
+    state = train.train(cfg, progress=False)
+    losses = [h["loss"] for h in state["history"] if "loss" in h]
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])
+    assert {"ce_ssc", "sem_scal", "geo_scal"} <= set(state["history"][0])
+    assert state["model"]["head.classify.weight"].shape[0] == 20 and state["class_weights"].shape == (20,)
+    (val,) = [h["val"] for h in state["history"] if "val" in h]
+    net = train.load_model(tmp_path / "model.pt", 1)
+    frames = train.Stage1Frames(root, ["01"], progress=False, full_target=True)
+    direct = train.evaluate_ssc(net, frames)
+    assert val["51.2"]["miou"] == pytest.approx(direct[51.2]["miou"]) and direct[51.2]["iou"] > 0

@@ -96,7 +96,7 @@ def test_stage2_checkpoint_rebuilds_the_model(full_run):
         assert torch.equal(tensor, full["model"][name]), name
     # the validation in the history is the model's own score on the sample
     frames = train.Stage2Frames(SAMPLE, ["00"], proposals_dir=cfg.proposals_dir, progress=False)
-    direct = train.evaluate_stage2(model, frames)
+    direct = train.evaluate_ssc(model, frames)
     val = [h["val"] for h in state["history"] if "val" in h][0]
     assert val["51.2"]["miou"] == pytest.approx(direct[51.2]["miou"]) and val["12.8"]["iou"] == pytest.approx(direct[12.8]["iou"])
 
@@ -146,6 +146,8 @@ def test_stage2_loss_is_the_release_sum():
     (dict(stage=2, proposals_dir="p", class_weights="uniform"), "class_weights must be one of"),
     (dict(stage=2, proposals_dir="p", pretrained="r50.pth"), "only the paper preset"),
     (dict(stage=1, temporal=True), r"\['temporal'\] apply to stage 2 only"),
+    (dict(stage=2, proposals_dir="p", semantic=True), "semantic applies to stage 1 only"),
+    (dict(stage=1, semantic=True, pos_weight=2.0), "pos_weight: the occupancy BCE's weight"),
     (dict(stage=3), "stage must be 1 or 2"),
 ])
 def test_config_errors_name_the_field(kw, message):

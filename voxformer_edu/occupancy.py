@@ -42,6 +42,7 @@ class OccupancyConfig:
     head_features: int = 1  # features per height entering the 3D head (1:2 channels = this x output Z)
     head_channels: int = 8  # channels of the 3D head's convolutions
     head_dilations: tuple[int, ...] = (1, 2, 3)  # one residual branch of two dilated 3x3x3 convs per entry
+    classes: int = 2  # logits per voxel: 2 (empty, occupied) for Θ_occ; 20 for the LMSCNet* baseline
 
     @classmethod
     def paper(cls) -> "OccupancyConfig":
@@ -151,7 +152,12 @@ class OccupancyHead3d(nn.Module):
 
 
 class OccupancyNet(nn.Module):
-    """Θ_occ: M_in (B, X, Y, Z) at 0.2 m -> occupancy logits (B, 2, X/2, Y/2, Z') at 0.4 m."""
+    """Θ_occ: M_in (B, X, Y, Z) at 0.2 m -> occupancy logits (B, 2, X/2, Y/2, Z') at 0.4 m.
+
+    With `OccupancyConfig.classes` = 20 the same network predicts the 20 classes of SSC
+    from M_in alone: the paper's LMSCNet* baseline (LMSCNet on pseudo-LiDAR from depth,
+    Table 1), here at 1:2.
+    """
 
     def __init__(self, config: OccupancyConfig):
         super().__init__()
@@ -168,7 +174,7 @@ class OccupancyNet(nn.Module):
         self.config = config
         self.encoder = Encoder2d(Z, config.encoder_channels)
         self.decoder = Decoder2d(config.encoder_channels, config.decoder_channels, config.head_features * z)
-        self.head = OccupancyHead3d(config.head_features, config.head_channels, config.head_dilations)
+        self.head = OccupancyHead3d(config.head_features, config.head_channels, config.head_dilations, config.classes)
         self.apply(self._init_weights)
 
     @staticmethod
@@ -191,8 +197,9 @@ class OccupancyNet(nn.Module):
                 any numeric dtype, indexed [x, y, z] in the LiDAR frame.
 
         Returns:
-            Tensor of shape (B, 2, x, y, z) = (B, 2, 128, 128, 16) giving the logits of
-            empty (channel 0) and occupied (channel 1) for every voxel of the 0.4 m grid.
+            Tensor of shape (B, C, x, y, z) = (B, 2, 128, 128, 16) giving the logits of
+            empty (channel 0) and occupied (channel 1) for every voxel of the 0.4 m grid;
+            with `classes` = 20, C = 20 class logits (train ids 0..19).
         """
         if m_in.ndim != 4 or tuple(m_in.shape[1:]) != tuple(self.config.input_shape):
             raise ValueError(
@@ -211,8 +218,8 @@ class OccupancyNet(nn.Module):
         bev = self.decoder(features)  # (B, F * z, x, y)
         # 4. Channels -> (features, heights): a 3D volume on the query grid.
         volume = bev.view(B, n_feat, z, x, y).permute(0, 1, 3, 4, 2)  # (B, F, x, y, z)
-        # 5. 3D head: two logits per voxel.
-        return self.head(volume)  # (B, 2, x, y, z)
+        # 5. 3D head: two (or `classes`) logits per voxel.
+        return self.head(volume)  # (B, C, x, y, z)
 
 
 def predict_occupancy(logits: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,9 @@ an uninterrupted one. Checkpoints hold only tensors and plain values, so they lo
 the model (`load_model`).
 
 Stage 1 trains Θ_occ (`occupancy.OccupancyNet`) to map M_in, the voxelized depth, to the
-occupancy of the 1:2 ground truth with `losses.occupancy_bce_loss`.
+occupancy of the 1:2 ground truth with `losses.occupancy_bce_loss`. With `semantic` the same
+network gets a 20-class head and stage 2's loss: the paper's LMSCNet* baseline (semantics
+from the pseudo point cloud alone, no image features), scored like stage 2.
 
 Stage 2 trains VoxFormer (`model.VoxFormer`; VoxFormer-T with `temporal`) from the images
 and stage 1's occupancy M_out (128 x 128 x 16) with the release's loss,
@@ -64,7 +66,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +77,7 @@ from tqdm import tqdm
 
 from voxformer_edu import geometry, kitti, losses, metrics
 from voxformer_edu.data import OFFSETS_S, SemanticKittiSSC
-from voxformer_edu.model import VoxFormer, VoxFormerConfig
+from voxformer_edu.model import VoxFormer, VoxFormerConfig, upsample_to_benchmark
 from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet, predict_occupancy
 from voxformer_edu.queries import QUERY_GRID
 
@@ -98,6 +100,7 @@ class TrainConfig:
     """
 
     stage: int = 1  # 1: occupancy network Θ_occ; 2: VoxFormer (images + M_out -> classes)
+    semantic: bool = False  # stage 1: 20 classes from M_in alone with stage 2's loss (the LMSCNet* baseline)
     preset: str = "tiny"  # model size: "tiny" or "paper" (the stage config's classmethods)
     dataset: str = "data"  # SemanticKITTI-layout root
     train_sequences: tuple[str, ...] = ("00",)  # sequences to train on
@@ -138,16 +141,20 @@ def check_config(cfg: TrainConfig) -> None:
         raise ValueError(f"TrainConfig.stage must be 1 or 2, got {cfg.stage!r}")
     if cfg.preset not in ("tiny", "paper"):
         raise ValueError(f"TrainConfig.preset must be 'tiny' or 'paper', got {cfg.preset!r}")
+    if cfg.class_weights not in CLASS_WEIGHTS:
+        raise ValueError(f"TrainConfig.class_weights must be one of {CLASS_WEIGHTS}, got {cfg.class_weights!r}")
     if cfg.stage == 1:
         extra = [name for name in ("temporal", "stage1_checkpoint", "proposals_dir", "pretrained")
                  if getattr(cfg, name) not in (None, False)]
         if extra:
             raise ValueError(f"TrainConfig: {extra} apply to stage 2 only")
+        if cfg.semantic and cfg.pos_weight is not None:
+            raise ValueError("TrainConfig.pos_weight: the occupancy BCE's weight; a semantic stage 1 trains with stage 2's loss")
         return
+    if cfg.semantic:
+        raise ValueError("TrainConfig.semantic applies to stage 1 only (stage 2 is semantic anyway)")
     if (cfg.stage1_checkpoint is None) == (cfg.proposals_dir is None):
         raise ValueError("TrainConfig: stage 2 needs exactly one source of M_out, stage1_checkpoint or proposals_dir")
-    if cfg.class_weights not in CLASS_WEIGHTS:
-        raise ValueError(f"TrainConfig.class_weights must be one of {CLASS_WEIGHTS}, got {cfg.class_weights!r}")
     if cfg.pretrained is not None and cfg.preset != "paper":
         raise ValueError("TrainConfig.pretrained: only the paper preset's ResNet-50 loads torchvision weights")
 
@@ -334,15 +341,17 @@ class Stage1Frames(Dataset):
 
     M_in is the voxelized pseudo point cloud of the frame's depth map (Eq. 1); the
     target is the 1:2 train-id grid (`kitti.downsample_target`), 255 ignored.
-    Items: {"m_in": bool (256, 256, 32), "target_1_2": uint8 (128, 128, 16)}.
+    Items: {"m_in": bool (256, 256, 32), "target_1_2": uint8 (128, 128, 16)}, and with
+    `full_target` also "target": uint8 (256, 256, 32), the benchmark grid (2 MB a frame).
     """
 
-    def __init__(self, root, sequences, depth_dir: str = "depth", progress: bool = True):
+    def __init__(self, root, sequences, depth_dir: str = "depth", progress: bool = True, full_target: bool = False):
         frames = SemanticKittiSSC(root, sequences, depth_dir=depth_dir, images=False)
+        keys = ("target_1_2", "target") if full_target else ("target_1_2",)
         self.items = []
         for i in tqdm(range(len(frames)), desc="preparing frames", unit="frame", disable=not progress):
             item = frames[i]
-            self.items.append({"m_in": m_in_of(item), "target_1_2": item["target_1_2"]})
+            self.items.append({"m_in": m_in_of(item), **{k: item[k] for k in keys}})
 
     def __len__(self) -> int:
         return len(self.items)
@@ -377,6 +386,9 @@ def read_proposals(path) -> np.ndarray:
 @torch.no_grad()
 def occupancy_of(stage1: torch.nn.Module, item: dict) -> torch.Tensor:
     """M_out = Θ_occ(M_in) of one item with a depth map: bool (128, 128, 16) on the CPU."""
+    if stage1.config.classes != 2:
+        raise ValueError("a semantic stage-1 network (the LMSCNet* baseline) predicts classes, not M_out; "
+                         "give the occupancy network")
     device = next(stage1.parameters()).device
     m_in = torch.from_numpy(m_in_of(item))[None].to(device)  # (1, 256, 256, 32)
     return predict_occupancy(stage1(m_in))[0].cpu()  # (128, 128, 16)
@@ -454,6 +466,14 @@ def stage2_class_weights(cfg: TrainConfig, frames: SemanticKittiSSC, key: str, w
     return losses.class_weights(_sum_over_ranks(counts, world))
 
 
+def _class_weights(cfg: TrainConfig, state: dict | None, key: str, world: World, device) -> torch.Tensor:
+    """Eq. 6's weights of a run: those saved in the checkpoint it resumes, else counted."""
+    if state is not None and "class_weights" in state:
+        return state["class_weights"].to(device)
+    labels = SemanticKittiSSC(cfg.dataset, cfg.train_sequences, depth_dir=None, images=False)
+    return stage2_class_weights(cfg, labels, key, world).to(device)
+
+
 # ----------------------------------------------------------------------------------------
 # Models and checkpoints
 
@@ -468,7 +488,8 @@ def build_model(cfg: TrainConfig, load_pretrained: bool = True) -> torch.nn.Modu
     """
     check_config(cfg)
     if cfg.stage == 1:
-        return OccupancyNet(OccupancyConfig.tiny() if cfg.preset == "tiny" else OccupancyConfig.paper())
+        occupancy = OccupancyConfig.tiny() if cfg.preset == "tiny" else OccupancyConfig.paper()
+        return OccupancyNet(replace(occupancy, classes=20) if cfg.semantic else occupancy)
     if cfg.preset == "tiny":
         return VoxFormer(VoxFormerConfig.tiny(cfg.temporal))
     return VoxFormer(VoxFormerConfig.paper(cfg.temporal, cfg.pretrained if load_pretrained else None))
@@ -550,44 +571,71 @@ def _all_reduce_metrics(scores: metrics.RangeMetrics, world: World) -> metrics.R
 
 @torch.no_grad()
 def evaluate_stage1(model: torch.nn.Module, dataset: Dataset, batch_size: int = 1, world: World | None = None) -> dict:
-    """Completion scores of M_out and of the raw M_in (at 1:2) against the 1:2 targets.
+    """Completion scores of M_out and of the raw M_in (at 1:2) against the 1:2 targets,
+    and of M_in on the benchmark grid when the items hold the full target.
 
     Args:
         model: the occupancy network (on any device).
-        dataset: `Stage1Frames`.
+        dataset: `Stage1Frames` (with `full_target` for "m_in_full").
         batch_size: frames per forward pass.
         world: the processes sharing out the frames (rank::size each, matrices summed).
 
     Returns:
         {"m_out": {range: scores}, "m_in": {range: scores}} with `metrics.RangeMetrics`
         scores (only the completion ones mean anything: the prediction's class 1 is
-        "occupied").
+        "occupied"), plus "m_in_full": M_in (256 x 256 x 32) against "target", the
+        raw-depth baseline on the benchmark grid, when the items hold it.
     """
     world = world or World()
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
     scores = {"m_out": metrics.RangeMetrics(), "m_in": metrics.RangeMetrics()}
+    if len(dataset) and "target" in dataset[0]:
+        scores["m_in_full"] = metrics.RangeMetrics()
     mine = list(range(world.rank, len(dataset), world.size))
     for start in range(0, len(mine), batch_size):
         batch = default_collate([dataset[i] for i in mine[start:start + batch_size]])
         m_out = predict_occupancy(model(batch["m_in"].to(device))).cpu()
         scores["m_out"].add_batch(m_out.to(torch.uint8), batch["target_1_2"])
         scores["m_in"].add_batch(geometry.downsample_occupancy(batch["m_in"]).to(torch.uint8), batch["target_1_2"])
+        if "m_in_full" in scores:
+            scores["m_in_full"].add_batch(batch["m_in"].to(torch.uint8), batch["target"])
     model.train(was_training)
     return {name: _all_reduce_metrics(s, world).compute() for name, s in scores.items()}
 
 
 @torch.no_grad()
-def evaluate_stage2(model: VoxFormer, dataset: Dataset, world: World | None = None, progress: bool = False) -> dict:
-    """The benchmark's scores of a stage-2 model on the 256 x 256 x 32 grid.
+def predict_batch(model: torch.nn.Module, batch: dict) -> torch.Tensor:
+    """Train ids on the benchmark grid of a semantic model, for a collated batch.
 
-    Predictions are `VoxFormer.predict` (nearest-upsampled to the benchmark grid for a
+    Args:
+        model: `model.VoxFormer` (reads "images", "P2", "Tr", "lidar_to_frame", "m_out"),
+            or a semantic `occupancy.OccupancyNet`, the LMSCNet* baseline (reads "m_in").
+        batch: collated items of `Stage2Frames` or `Stage1Frames`.
+
+    Returns:
+        int64 Tensor of shape (B, 256, 256, 32) giving the argmax class 0..19 of every
+        voxel, nearest-upsampled from a coarser output grid, on the model's device.
+    """
+    if isinstance(model, VoxFormer):
+        return model.predict(batch["images"], batch["P2"], batch["Tr"], batch["lidar_to_frame"], batch["m_out"])
+    if not isinstance(model, OccupancyNet) or model.config.classes != len(kitti.CLASS_NAMES):
+        raise ValueError("predict_batch: needs VoxFormer or a semantic (20-class) OccupancyNet")
+    m_in = batch["m_in"].to(next(model.parameters()).device)  # (B, 256, 256, 32)
+    return upsample_to_benchmark(model(m_in).argmax(1))  # (B, 256, 256, 32)
+
+
+@torch.no_grad()
+def evaluate_ssc(model: torch.nn.Module, dataset: Dataset, world: World | None = None, progress: bool = False) -> dict:
+    """The benchmark's scores of a semantic model on the 256 x 256 x 32 grid.
+
+    Predictions are `predict_batch` (nearest-upsampled to the benchmark grid for a
     coarser output) in eval mode, against the full target, accumulated over the frames.
 
     Args:
-        model: `model.VoxFormer` (on any device).
-        dataset: `Stage2Frames` with targets.
+        model: `model.VoxFormer`, or the LMSCNet* baseline (on any device).
+        dataset: `Stage2Frames` (VoxFormer) or `Stage1Frames(full_target=True)`, with targets.
         world: the processes sharing out the frames (rank::size each, matrices summed).
         progress: show a progress bar.
 
@@ -600,10 +648,43 @@ def evaluate_stage2(model: VoxFormer, dataset: Dataset, world: World | None = No
     scores = metrics.RangeMetrics()
     for i in tqdm(range(world.rank, len(dataset), world.size), desc="validation", unit="frame", disable=not progress):
         batch = default_collate([dataset[i]])
-        pred = model.predict(batch["images"], batch["P2"], batch["Tr"], batch["lidar_to_frame"], batch["m_out"])
-        scores.add_batch(pred.cpu(), batch["target"])
+        scores.add_batch(predict_batch(model, batch).cpu(), batch["target"])
     model.train(was_training)
     return _all_reduce_metrics(scores, world).compute()
+
+
+def evaluate_checkpoint(checkpoint, dataset, sequences, stage1_checkpoint=None, depth_dir: str = "depth",
+                        device: str | None = None, progress: bool = False) -> dict:
+    """The benchmark's scores of a trained semantic model on labelled sequences.
+
+    Args:
+        checkpoint: a stage-2 checkpoint (VoxFormer) or a semantic stage-1 one (LMSCNet*).
+        dataset: dataset root with the sequences' images, depth maps and voxels/.
+        sequences: sequence ids.
+        stage1_checkpoint: VoxFormer's M_out source; None: the stage-1 checkpoint it was
+            trained with (its `stage1_checkpoint`; a training on proposal files needs this).
+        depth_dir: folder of depth maps under each sequence.
+        device: where the models run (None: CUDA when available).
+        progress: show progress bars.
+
+    Returns:
+        {range_m: `metrics.SSCMetrics.compute()` dict} for 12.8, 25.6 and 51.2 m.
+    """
+    device = _device(device)
+    state = load_checkpoint(checkpoint)
+    cfg = config_of(state)
+    if cfg.stage == 1:
+        if not cfg.semantic:
+            raise ValueError(f"{checkpoint}: an occupancy network; score it with `evaluate_stage1`")
+        frames = Stage1Frames(dataset, sequences, depth_dir, progress, full_target=True)
+        return evaluate_ssc(model_from_state(state, 1, device), frames, progress=progress)
+    model = model_from_state(state, 2, device, source=str(checkpoint))
+    stage1_checkpoint = stage1_checkpoint or cfg.stage1_checkpoint
+    if stage1_checkpoint is None:
+        raise ValueError(f"{checkpoint}: trained on proposal files; pass the stage-1 checkpoint that gives M_out")
+    stage1 = load_model(stage1_checkpoint, 1, device)
+    frames = Stage2Frames(dataset, sequences, model.config.frame_offsets, stage1, depth_dir=depth_dir, progress=progress)
+    return evaluate_ssc(model, frames, progress=progress)
 
 
 # ----------------------------------------------------------------------------------------
@@ -688,8 +769,12 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
     # 2. The data: M_in and targets (stage 1); images, M_out and targets (stage 2).
     if cfg.stage == 1:
         train_set = Stage1Frames(cfg.dataset, cfg.train_sequences, cfg.depth_dir, progress)
-        val_set = Stage1Frames(cfg.dataset, cfg.val_sequences, cfg.depth_dir, progress) if cfg.val_sequences else None
+        val_set = None
+        if cfg.val_sequences:
+            val_set = Stage1Frames(cfg.dataset, cfg.val_sequences, cfg.depth_dir, progress, full_target=cfg.semantic)
         key, weights = "target_1_2", None
+        if cfg.semantic:
+            weights = _class_weights(cfg, state, key, world, device)
     else:
         stage1 = load_model(cfg.stage1_checkpoint, 1, device) if cfg.stage1_checkpoint else None
         offsets = net.config.frame_offsets
@@ -701,11 +786,7 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
         train_set = frames(cfg.train_sequences)
         val_set = frames(cfg.val_sequences) if cfg.val_sequences else None
         key = target_key(net)
-        if state is not None and "class_weights" in state:
-            weights = state["class_weights"].to(device)
-        else:
-            labels = SemanticKittiSSC(cfg.dataset, cfg.train_sequences, depth_dir=None, images=False)
-            weights = stage2_class_weights(cfg, labels, key, world).to(device)
+        weights = _class_weights(cfg, state, key, world, device)
     if len(train_set) == 0:
         raise ValueError(f"{cfg.dataset}: no labelled frames in sequences {cfg.train_sequences}")
     sampler = EpochSampler(len(train_set), cfg.seed, start=samples, rank=world.rank, world_size=world.size)
@@ -742,7 +823,10 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
         target = batch[key].to(device, non_blocking=True)
         if cfg.stage == 1:
             logits = model(batch["m_in"].to(device, non_blocking=True))
-            parts = {"loss": losses.occupancy_bce_loss(logits, target, pos_weight=cfg.pos_weight)}
+            if cfg.semantic:
+                parts = stage2_loss(logits, target, weights)
+            else:
+                parts = {"loss": losses.occupancy_bce_loss(logits, target, pos_weight=cfg.pos_weight)}
         else:
             logits = model(batch["images"].to(device, non_blocking=True), batch["P2"], batch["Tr"],
                            batch["lidar_to_frame"], batch["m_out"].to(device, non_blocking=True))
@@ -759,13 +843,13 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
         bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", samples_per_s=f"{rate:.2f}")
         if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
             _broadcast_buffers(net, world)
-            if cfg.stage == 1:
+            if cfg.stage == 1 and not cfg.semantic:
                 scores = _scalar_scores(evaluate_stage1(net, val_set, world=world)["m_out"])
             else:
-                scores = _scalar_scores(evaluate_stage2(net, val_set, world=world), ("iou", "precision", "recall", "miou"))
+                scores = _scalar_scores(evaluate_ssc(net, val_set, world=world), ("iou", "precision", "recall", "miou"))
             history.append({"step": step, "val": scores})
             line = ", ".join(f"{r} m {100 * s['iou']:.2f}" for r, s in scores.items())
-            if cfg.stage == 2:
+            if cfg.stage == 2 or cfg.semantic:
                 line += f"; mIoU {100 * scores['51.2']['miou']:.2f}"
             if world.main:
                 bar.write(f"step {step}: val IoU {line}")
@@ -825,13 +909,14 @@ def predict_labels(checkpoint, dataset, sequences, out, stage1_checkpoint=None, 
                    depth_dir: str = "depth", device: str | None = None, progress: bool = True) -> list[Path]:
     """Write stage 2's predictions in the benchmark's submission format:
     OUT/sequences/XX/predictions/NNNNNN.label, raw ids of `VoxFormer.predict`'s
-    256 x 256 x 32 train ids (`kitti.train_to_raw`, `kitti.write_label`).
+    256 x 256 x 32 train ids (`kitti.train_to_raw`, `kitti.write_label`); for a semantic
+    stage-1 checkpoint (the LMSCNet* baseline), those of `predict_batch` on M_in.
 
     Frames are the labelled ones of a sequence with a voxels/ folder, else every 5th
     image. `voxformer-edu evaluate --predictions OUT` scores them.
 
     Args:
-        checkpoint: a stage-2 checkpoint.
+        checkpoint: a stage-2 checkpoint, or a semantic stage-1 one.
         dataset: dataset root with sequences/XX/ images, calib.txt and poses.txt.
         sequences: sequence ids.
         out: root to write under (may be the dataset root).
@@ -847,6 +932,11 @@ def predict_labels(checkpoint, dataset, sequences, out, stage1_checkpoint=None, 
     """
     device = _device(device)
     state = load_checkpoint(checkpoint)
+    cfg = config_of(state)
+    if cfg.stage == 1 and cfg.semantic:  # the LMSCNet* baseline: from the depth maps alone
+        if stage1_checkpoint is not None or proposals_dir is not None:
+            raise ValueError(f"{checkpoint}: the semantic stage-1 baseline reads the depth maps, not M_out")
+        return _predict_labels_from_depth(model_from_state(state, 1, device), dataset, sequences, out, depth_dir, progress)
     model = model_from_state(state, 2, device, source=str(checkpoint))
     if stage1_checkpoint is None and proposals_dir is None:
         cfg = config_of(state)
@@ -859,10 +949,26 @@ def predict_labels(checkpoint, dataset, sequences, out, stage1_checkpoint=None, 
         frames = Stage2Frames(dataset, [sequence], model.config.frame_offsets, stage1, proposals_dir, depth_dir,
                               targets=_has_labels(dataset, sequence), progress=progress)
         for i in tqdm(range(len(frames)), desc=f"stage 2, sequence {sequence}", unit="frame", disable=not progress):
-            batch = default_collate([frames[i]])
-            labels = model.predict(batch["images"], batch["P2"], batch["Tr"], batch["lidar_to_frame"], batch["m_out"])
-            name = kitti.frame_name(batch["frame"][0])
-            path = kitti.sequence_dir(out, batch["sequence"][0]) / "predictions" / f"{name}.label"
-            kitti.write_label(path, kitti.train_to_raw(labels[0].cpu().numpy(), str(path)))
-            written.append(path)
+            written.append(_write_prediction(out, model, default_collate([frames[i]])))
     return written
+
+
+def _predict_labels_from_depth(model, dataset, sequences, out, depth_dir, progress) -> list[Path]:
+    """`predict_labels` of the semantic stage-1 baseline: M_in of every frame's depth map."""
+    written = []
+    for sequence in sequences:
+        frames = SemanticKittiSSC(dataset, [sequence], depth_dir=depth_dir, images=False,
+                                  targets=_has_labels(dataset, sequence))
+        for i in tqdm(range(len(frames)), desc=f"LMSCNet*, sequence {sequence}", unit="frame", disable=not progress):
+            item = frames[i]
+            batch = {"m_in": torch.from_numpy(m_in_of(item))[None], "sequence": [item["sequence"]], "frame": [item["frame"]]}
+            written.append(_write_prediction(out, model, batch))
+    return written
+
+
+def _write_prediction(out, model, batch) -> Path:
+    """OUT/sequences/XX/predictions/NNNNNN.label of a one-item batch, raw ids."""
+    labels = predict_batch(model, batch)[0].cpu().numpy()  # (256, 256, 32) train ids
+    path = kitti.sequence_dir(out, batch["sequence"][0]) / "predictions" / f"{kitti.frame_name(batch['frame'][0])}.label"
+    kitti.write_label(path, kitti.train_to_raw(labels, str(path)))
+    return path
