@@ -489,7 +489,7 @@ def build_model(cfg: TrainConfig, load_pretrained: bool = True) -> torch.nn.Modu
     check_config(cfg)
     if cfg.stage == 1:
         occupancy = OccupancyConfig.tiny() if cfg.preset == "tiny" else OccupancyConfig.paper()
-        return OccupancyNet(replace(occupancy, classes=20) if cfg.semantic else occupancy)
+        return OccupancyNet(replace(occupancy, classes=kitti.N_CLASSES) if cfg.semantic else occupancy)
     if cfg.preset == "tiny":
         return VoxFormer(VoxFormerConfig.tiny(cfg.temporal))
     return VoxFormer(VoxFormerConfig.paper(cfg.temporal, cfg.pretrained if load_pretrained else None))
@@ -620,7 +620,7 @@ def predict_batch(model: torch.nn.Module, batch: dict) -> torch.Tensor:
     """
     if isinstance(model, VoxFormer):
         return model.predict(batch["images"], batch["P2"], batch["Tr"], batch["lidar_to_frame"], batch["m_out"])
-    if not isinstance(model, OccupancyNet) or model.config.classes != len(kitti.CLASS_NAMES):
+    if not isinstance(model, OccupancyNet) or model.config.classes != kitti.N_CLASSES:
         raise ValueError("predict_batch: needs VoxFormer or a semantic (20-class) OccupancyNet")
     m_in = batch["m_in"].to(next(model.parameters()).device)  # (B, 256, 256, 32)
     return upsample_to_benchmark(model(m_in).argmax(1))  # (B, 256, 256, 32)

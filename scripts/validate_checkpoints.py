@@ -1,0 +1,87 @@
+"""Score the committed tiny checkpoints on the validation sequences; write the results to
+checkpoints/validation.json (which tests/test_checkpoints.py reproduces) and print the
+README's tables.
+
+The validation sequences are generated, not committed (about 4 s a labelled frame)::
+
+    voxformer-edu synth --out data/synth --sequences 2 --frames 50 --seed 2 --first 8
+    python scripts/validate_checkpoints.py --dataset data/synth
+
+Rows: the raw-depth baseline (M_in, the voxelized stereo depth, as a prediction without
+semantics; on the benchmark grid and pooled to 1:2), stage 1's M_out (1:2 grid, completion
+only), LMSCNet* (the stage-1 network with a 20-class head on M_in) and VoxFormer-S; every
+score on the benchmark grid 256 x 256 x 32 except the two at 1:2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from voxformer_edu import metrics, train
+from voxformer_edu.kitti import CLASS_NAMES
+
+ROOT = Path(__file__).resolve().parent.parent
+CHECKPOINTS = {
+    "stage1": "checkpoints/stage1_tiny/model.pt",
+    "lmscnet": "checkpoints/lmscnet_paper/model.pt",
+    "voxformer_s": "checkpoints/voxformer_s_tiny/model.pt",
+}
+VALIDATION = {"seed": 2, "sequences": ["08", "09"], "frames": 50}  # `voxformer-edu synth` arguments
+
+
+def validate(dataset, sequences) -> dict:
+    """`metrics.results_to_json` dicts on the sequences: "m_in" (256 x 256 x 32), "m_in_1_2" and
+    "m_out" (stage 1's grid, 128 x 128 x 16), "lmscnet" and "voxformer_s"."""
+    stage1 = train.load_model(ROOT / CHECKPOINTS["stage1"], 1)
+    frames = train.Stage1Frames(dataset, sequences, progress=False, full_target=True)
+    occupancy = train.evaluate_stage1(stage1, frames)
+    results = {"m_in": occupancy["m_in_full"], "m_in_1_2": occupancy["m_in"], "m_out": occupancy["m_out"]}
+    results["lmscnet"] = train.evaluate_checkpoint(ROOT / CHECKPOINTS["lmscnet"], dataset, sequences, device="cpu")
+    results["voxformer_s"] = train.evaluate_checkpoint(ROOT / CHECKPOINTS["voxformer_s"], dataset, sequences,
+                                                       stage1_checkpoint=ROOT / CHECKPOINTS["stage1"], device="cpu")
+    return {name: metrics.results_to_json(r) for name, r in results.items()}
+
+
+def tables(results: dict) -> str:
+    """Markdown: IoU / mIoU per range, then per-class IoU at 51.2 m, beside the paper's."""
+    names = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at 1:2 (no semantics)",
+             "m_out": "stage 1 M_out (1:2, no semantics)",
+             "lmscnet": "LMSCNet* (Θ_occ + 20-class head on M_in)", "voxformer_s": "VoxFormer-S (tiny)"}
+    ranges = ("12.8", "25.6", "51.2")
+    lines = ["| model | " + " | ".join(f"IoU {r} m" for r in ranges) + " | " + " | ".join(f"mIoU {r} m" for r in ranges) + " |",
+             "|---" * 7 + "|"]
+    for key, name in names.items():
+        row = results[key]["ranges"]
+        miou = ["–"] * 3 if key.startswith("m_") else [f"{100 * row[r]['miou']:.2f}" for r in ranges]
+        lines.append(f"| {name} | " + " | ".join(f"{100 * row[r]['iou']:.2f}" for r in ranges) + " | " + " | ".join(miou) + " |")
+    for method in ("LMSCNet*", "VoxFormer-S"):
+        paper = metrics.PAPER_TABLE1[method]
+        lines.append(f"| paper: {method} (SemanticKITTI val) | " + " | ".join(f"{paper[float(r)]['iou']:.2f}" for r in ranges)
+                     + " | " + " | ".join(f"{paper[float(r)]['miou']:.2f}" for r in ranges) + " |")
+    lines += ["", "| class (51.2 m) | LMSCNet* | VoxFormer-S | paper LMSCNet* | paper VoxFormer-S |", "|---|---|---|---|---|"]
+    for c in range(1, len(CLASS_NAMES)):
+        ours = [100 * results[k]["ranges"]["51.2"]["iou_per_class"][c] for k in ("lmscnet", "voxformer_s")]
+        paper = [metrics.PAPER_TABLE1[m][51.2]["iou_per_class"][c - 1] for m in ("LMSCNet*", "VoxFormer-S")]
+        lines.append(f"| {CLASS_NAMES[c]} | " + " | ".join(f"{v:.2f}" for v in ours + paper) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", default="data/synth", help="root holding the validation sequences")
+    parser.add_argument("--out", default=str(ROOT / "checkpoints" / "validation.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    results = validate(args.dataset, VALIDATION["sequences"])
+    payload = {"validation": VALIDATION, "checkpoints": CHECKPOINTS, "results": results}
+    Path(args.out).write_text(json.dumps(payload, indent=1) + "\n")
+    print(tables(results))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""The committed checkpoints reproduce their validation numbers (checkpoints/validation.json,
+the README's tables) on the validation sequences regenerated here from their seed."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from voxformer_edu import synth, train
+
+ROOT = Path(__file__).resolve().parent.parent
+COMMITTED = json.loads((ROOT / "checkpoints" / "validation.json").read_text())
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("validate_checkpoints", ROOT / "scripts" / "validate_checkpoints.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def validation_root(tmp_path_factory):
+    """The validation sequences, labelled frames only (all that stage 1 and VoxFormer-S read)."""
+    spec = COMMITTED["validation"]
+    first = int(spec["sequences"][0])
+    assert [f"{first + i:02d}" for i in range(len(spec["sequences"]))] == spec["sequences"]
+    root = tmp_path_factory.mktemp("validation")
+    synth.generate(root, len(spec["sequences"]), spec["frames"], spec["seed"], first_sequence=first,
+                   progress=False, stereo=True, labelled_only=True)
+    return root
+
+
+def test_committed_checkpoints_load_with_weights_only():
+    for name, path in COMMITTED["checkpoints"].items():
+        state = torch.load(ROOT / path, map_location="cpu", weights_only=True)
+        model = train.model_from_state(state)
+        assert not model.training, name
+    assert train.config_of(torch.load(ROOT / COMMITTED["checkpoints"]["lmscnet"], weights_only=True)).semantic
+
+
+def test_validation_numbers_reproduce(validation_root):
+    torch.set_num_threads(1)
+    results = _script().validate(validation_root, COMMITTED["validation"]["sequences"])
+    for model, committed in COMMITTED["results"].items():
+        for r, scores in committed["ranges"].items():
+            got = results[model]["ranges"][r]
+            assert got["n_voxels"] == scores["n_voxels"], (model, r)  # the same evaluated voxels
+            for key in ("iou", "precision", "recall", "miou"):
+                assert got[key] == pytest.approx(scores[key], abs=2e-3), (model, r, key)
+            assert got["iou_per_class"] == pytest.approx(scores["iou_per_class"], abs=1e-2), (model, r)
