@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from voxformer_edu import cli, demo, kitti, record
@@ -13,17 +14,29 @@ def test_demo_writes_recording_and_figures(tmp_path, capsys):
     results = demo.run(SAMPLE, tmp_path)
     out = capsys.readouterr().out
     assert "M_out IoU" in out and str(tmp_path / "demo.rrd") in out
-    for name in ("image.png", "depth.png", "depth_error.png", "bev.png", "bev_stage1.png"):
+    assert "VoxFormer IoU" in out
+    for name in ("image.png", "depth.png", "depth_error.png", "bev.png", "bev_stage1.png", "bev_prediction.png",
+                 "class_iou.png", "attention.png"):
         assert (tmp_path / name).stat().st_size > 1000, name
     entities = record.read_entities(tmp_path / "demo.rrd")
     for entity in ("world/camera", "world/camera/image", "world/camera/depth", "world/pseudo_points", "world/m_in",
-                   "world/m_out", "world/proposals", "world/ground_truth", "world/errors/false_positive",
-                   "world/errors/false_negative"):
+                   "world/m_out", "world/proposals", "world/attention", "world/camera/image/attention",
+                   "world/prediction", "world/ground_truth", "world/errors/false_positive",
+                   "world/errors/false_negative", "world/errors/wrong_class"):
         assert entity in entities, entity
-    assert "Boxes3D:class_ids" in entities["world/ground_truth"]
-    # correction beats raw depth on the sample, at every range
+    assert "Boxes3D:class_ids" in entities["world/ground_truth"] and "Boxes3D:class_ids" in entities["world/prediction"]
+    assert "Points2D:positions" in entities["world/camera/image/attention"]
+    # correction beats raw depth on the sample, and so does stage 2's completion, at every range
     for r in results["m_in"]:
         assert results["m_out"][r]["iou"] > results["m_in"][r]["iou"]
+        assert results["prediction"][r]["iou"] > results["m_in"][r]["iou"] and results["prediction"][r]["miou"] > 0
+
+
+def test_attention_queries_are_seen_and_spread_near_to_far():
+    centres = np.array([[30.0, 0, 0], [5.0, 0, 0], [12.0, 0, 0], [50.0, 0, 0], [2.0, 0, 0]])
+    hit = np.array([True, True, True, False, True])
+    assert demo.attention_queries(centres, hit, n=3).tolist() == [4, 2, 0]  # x = 2, 12, 30; 50 m unseen
+    assert demo.attention_queries(centres, np.zeros(5, bool)).tolist() == []
 
 
 def test_demo_errors_name_what_is_missing(tmp_path, capsys):
@@ -31,6 +44,10 @@ def test_demo_errors_name_what_is_missing(tmp_path, capsys):
     assert "no sequences/ folder" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="none.pt: checkpoint not found"):
         demo.run(SAMPLE, tmp_path, stage1_checkpoint=tmp_path / "none.pt")
+    with pytest.raises(FileNotFoundError, match="none2.pt: checkpoint not found"):
+        demo.run(SAMPLE, tmp_path, stage2_checkpoint=tmp_path / "none2.pt")
+    with pytest.raises(ValueError, match="a stage-1 checkpoint, expected stage 2"):
+        demo.run(SAMPLE, tmp_path, stage2_checkpoint=demo.STAGE1_CHECKPOINT)
     # a corrupt label file is reported by name
     bad = tmp_path / "bad"
     seq = kitti.sequence_dir(bad, 0)

@@ -343,3 +343,14 @@ def test_paper_table1_rows_are_consistent():
             assert abs(np.mean(row["iou_per_class"]) - row["miou"]) < 0.01, (method, r)
     assert metrics.PAPER_TABLE1["VoxFormer-S"][51.2]["iou"] == 44.02
     assert metrics.PAPER_TABLE1["LMSCNet*"][12.8]["iou_per_class"][0] == 42.99  # car
+
+
+def test_voxel_errors_by_hand():
+    prediction = np.array([0, 1, 1, 9, 0, 9], np.uint8).reshape(1, 1, 6)
+    target = np.array([0, 0, 1, 1, 9, 255], np.uint8).reshape(1, 1, 6)
+    errors = metrics.voxel_errors(prediction, target)
+    assert errors["false_positive"].ravel().tolist() == [False, True, False, False, False, False]
+    assert errors["false_negative"].ravel().tolist() == [False, False, False, False, True, False]
+    assert errors["wrong_class"].ravel().tolist() == [False, False, False, True, False, False]
+    with pytest.raises(ValueError, match="differ in shape"):
+        metrics.voxel_errors(prediction, target[..., :5])

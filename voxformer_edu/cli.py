@@ -75,7 +75,8 @@ def _predict(args) -> int:
 def _demo(args) -> int:
     from voxformer_edu import demo
 
-    demo.run(args.sample, args.out, sequence=args.sequence)
+    demo.run(args.sample, args.out, sequence=args.sequence, stage1_checkpoint=args.stage1_checkpoint,
+             stage2_checkpoint=args.checkpoint)
     return 0
 
 
@@ -88,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SemanticKITTI-layout root of the sample (default: the bundled data_samples/)")
     p.add_argument("--sequence", default="00", help="sequence id inside the sample")
     p.add_argument("--out", default="outputs", help="folder for demo.rrd and the PNG figures")
+    p.add_argument("--stage1-checkpoint", default=None, help="stage-1 model.pt (default: the committed tiny one)")
+    p.add_argument("--checkpoint", default=None, help="VoxFormer-S model.pt (default: the committed tiny one)")
     p.set_defaults(func=_demo)
 
     p = sub.add_parser("synth", help="generate synthetic street-scene sequences in SemanticKITTI's layout")

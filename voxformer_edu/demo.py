@@ -2,10 +2,12 @@
 
 For every labelled frame of the sample: stereo depth from the image pair (§3.3) →
 the pseudo point cloud by Eq. 1 in the LiDAR frame → M_in, the voxelized point cloud →
-M_out = Θ_occ(M_in) with the committed stage-1 checkpoint → the query proposals (Eq. 2);
-completion scores of M_in and M_out against the ground truth, per range. Every
-intermediate 3D state goes to `OUT/demo.rrd` on the `frame` timeline; figures go to
-`OUT/*.png`.
+M_out = Θ_occ(M_in) with the committed stage-1 checkpoint → the query proposals (Eq. 2)
+→ stage 2, the committed VoxFormer-S: deformable cross-attention to the image (Eq. 4),
+mask tokens, 3D self-attention (Eq. 5) → a class per voxel. Scores against the ground
+truth per range: completion of M_in and M_out, and the benchmark's IoU and mIoU of the
+prediction. Every intermediate 3D state goes to `OUT/demo.rrd` on the `frame` timeline;
+figures go to `OUT/*.png`.
 """
 
 from __future__ import annotations
@@ -22,40 +24,53 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from voxformer_edu import depth, geometry, kitti, metrics, queries, record, train, viz  # noqa: E402
+from voxformer_edu import depth, geometry, kitti, metrics, record, train, viz  # noqa: E402
 from voxformer_edu.data import SemanticKittiSSC  # noqa: E402
 from voxformer_edu.occupancy import predict_occupancy  # noqa: E402
 
-STAGE1_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "stage1_tiny" / "model.pt"
+CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
+STAGE1_CHECKPOINT = CHECKPOINTS / "stage1_tiny" / "model.pt"
+STAGE2_CHECKPOINT = CHECKPOINTS / "voxformer_s_tiny" / "model.pt"
+N_ATTENTION_QUERIES = 6  # queries whose cross-attention samples are recorded
 
-ERROR_COLORS = {"false_positive": (230, 30, 30), "false_negative": (30, 90, 230)}  # RGB
+QUERY_COLORS = np.array([(228, 26, 28), (55, 126, 184), (77, 175, 74), (152, 78, 163), (255, 127, 0), (166, 86, 40)],
+                        np.uint8)  # one per recorded query
 
 
-def occupancy_errors(occupied: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """False-positive and false-negative voxels of an occupancy grid vs an SSC target.
+def attention_queries(centres: np.ndarray, hit: np.ndarray, n: int = N_ATTENTION_QUERIES) -> np.ndarray:
+    """Indices of `n` proposals the camera sees, spread from near to far (forward distance x).
 
     Args:
-        occupied: bool (X, Y, Z) predicted occupancy.
-        target: uint8 (X, Y, Z) train ids, 255 not evaluated.
+        centres: (Np, 3) proposal centres in the LiDAR frame, metres.
+        hit: bool (Np,) proposals that project into the image.
 
     Returns:
-        two bool (X, Y, Z) grids: predicted occupied but empty; occupied but missed.
+        int array of at most `n` indices into the proposals, nearest first.
     """
-    evaluated = target != kitti.IGNORE
-    truth = evaluated & (target != 0)
-    return occupied & evaluated & ~truth, truth & ~occupied
+    seen = np.flatnonzero(hit)
+    if len(seen) == 0:
+        return seen
+    by_distance = seen[np.argsort(centres[seen, 0], kind="stable")]
+    picks = np.linspace(0, len(by_distance) - 1, min(n, len(by_distance))).round().astype(int)
+    return by_distance[np.unique(picks)]
 
 
-def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=STAGE1_CHECKPOINT) -> dict:
-    """Run the demo and return {"m_in": {range_m: scores}, "m_out": {range_m: scores}}
-    (completion scores; M_in at 1:1, M_out at 1:2).
+def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stage2_checkpoint=None) -> dict:
+    """Run the demo and return {"m_in": {range_m: scores}, "m_out": {...}, "prediction": {...}}
+    (completion scores of M_in at 1:1 and M_out at 1:2; the benchmark's scores, mIoU
+    included, of stage 2's prediction at 1:1). The checkpoints default to the committed
+    tiny ones (`STAGE1_CHECKPOINT`, `STAGE2_CHECKPOINT`).
 
     Raises:
-        FileNotFoundError / KittiFormatError / ValueError: the sample or the checkpoint is
+        FileNotFoundError / KittiFormatError / ValueError: the sample or a checkpoint is
         missing or a file is corrupt; the message names the file.
     """
     t0 = time.perf_counter()
-    occupancy_net = train.load_model(stage1_checkpoint)
+    stage1_checkpoint, stage2_checkpoint = stage1_checkpoint or STAGE1_CHECKPOINT, stage2_checkpoint or STAGE2_CHECKPOINT
+    occupancy_net = train.load_model(stage1_checkpoint, 1)
+    voxformer = train.load_model(stage2_checkpoint, 2)
+    if voxformer.config.n_frames != 1:
+        raise ValueError(f"{stage2_checkpoint}: the demo runs VoxFormer-S (one image), not -T")
     sample_root, out_dir = Path(sample_root), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = SemanticKittiSSC(sample_root, [sequence], depth_dir=None, images=False)  # images read below, whole
@@ -64,7 +79,7 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=STAGE1_CHE
         raise kitti.KittiFormatError(f"{seq_dir}: no labelled frames")
     P3 = dataset.calib[seq_dir.name]["P3"]
     H, W = kitti.IMAGE_CROP
-    scores = {"m_in": metrics.RangeMetrics(), "m_out": metrics.RangeMetrics()}
+    scores = {"m_in": metrics.RangeMetrics(), "m_out": metrics.RangeMetrics(), "prediction": metrics.RangeMetrics()}
     rrd = out_dir / "demo.rrd"
     with record.Recorder(rrd) as rec:
         for i in tqdm(range(len(dataset)), desc="demo", unit="frame"):
@@ -80,15 +95,19 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=STAGE1_CHE
             # 2. Eq. 1: the pseudo point cloud in the LiDAR frame -> 3. M_in
             points = geometry.depth_to_lidar(stereo, P2, Tr)
             m_in = geometry.voxelize(points)
-            # 4. depth correction: M_out = Θ_occ(M_in) on the 1:2 query grid -> 5. proposals (Eq. 2)
+            # 4. depth correction: M_out = Θ_occ(M_in) on the 1:2 grid
             with torch.no_grad():
                 m_out = predict_occupancy(occupancy_net(torch.from_numpy(m_in)[None]))  # (1, 128, 128, 16)
-            proposals = queries.propose(m_out)
+            # 5. proposals on VoxFormer's query grid (Eq. 2) -> 6. stage 2: cross-attention,
+            # mask tokens, self-attention, a class per voxel
+            inputs = (torch.from_numpy(image)[None, None], torch.from_numpy(P2)[None], torch.from_numpy(Tr)[None],
+                      torch.eye(4, dtype=torch.float64)[None, None])  # images (1, 1, H, W, 3), P2, Tr, lidar_to_frame
+            samples = voxformer.attention_samples(*inputs, m_out)
+            prediction = voxformer.predict(*inputs, m_out)[0].numpy().astype(np.uint8)  # (256, 256, 32)
             m_out = m_out[0].numpy()
-            # class 1 = "occupied": completion scores only
-            scores["m_in"].add_batch(m_in.astype(np.uint8), target)
+            scores["m_in"].add_batch(m_in.astype(np.uint8), target)  # class 1 = "occupied": completion only
             scores["m_out"].add_batch(m_out.astype(np.uint8), item["target_1_2"])
-            false_pos, false_neg = occupancy_errors(m_in, target)
+            scores["prediction"].add_batch(prediction, target)
 
             rec.set_frame(frame)
             rec.log_camera("world/camera", image, P2, Tr, depth=stereo)
@@ -96,31 +115,57 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=STAGE1_CHE
             rec.log_points("world/pseudo_points", points, colors=image[valid], radii=0.03)
             rec.log_voxels("world/m_in", m_in)
             rec.log_voxels("world/m_out", m_out)
-            query_centres = geometry.voxel_centers(m_out.shape, 2 * kitti.VOXEL_SIZE).reshape(-1, 3)  # (Nq, 3)
-            rec.log_points("world/proposals", query_centres[proposals.index[0, proposals.mask[0]].numpy()],
-                           colors=np.array([20, 20, 20], np.uint8), radii=0.1)
+            centres = samples["centres"][0][samples["mask"][0]].numpy()  # (Np, 3)
+            rec.log_points("world/proposals", centres, colors=np.array([20, 20, 20], np.uint8), radii=0.15)
+            picked = attention_queries(centres, samples["hit"][0, 0][samples["mask"][0]].numpy())
+            _log_attention(rec, centres[picked], samples["pixels"][0, 0, picked].numpy(),
+                           samples["weights"][0, 0, picked].numpy())
+            rec.log_voxels("world/prediction", prediction)
             rec.log_voxels("world/ground_truth", target)
-            rec.log_voxels("world/errors/false_positive", false_pos, color=ERROR_COLORS["false_positive"])
-            rec.log_voxels("world/errors/false_negative", false_neg, color=ERROR_COLORS["false_negative"])
+            for name, grid in metrics.voxel_errors(prediction, target).items():
+                rec.log_voxels(f"world/errors/{name}", grid, color=viz.ERROR_COLORS[name])
 
             if i == 0:
-                write_figures(out_dir, image, stereo, m_in, m_out, target, item["target_1_2"], seq_dir, frame)
+                write_figures(out_dir, image, stereo, m_in, m_out, prediction, target, item["target_1_2"], seq_dir,
+                              frame, samples["pixels"][0, 0, picked].numpy())
     results = {name: m.compute() for name, m in scores.items()}
-    print(f"Completion vs ground truth, sequence {sequence}: M_in (voxelized stereo depth, 1:1) and "
-          f"M_out (corrected by Θ_occ, 1:2)")
-    print(f"{'range':>8} | {'M_in IoU':>8} {'prec.':>6} {'recall':>6} | {'M_out IoU':>9} {'prec.':>6} {'recall':>6}")
-    for r in results["m_in"]:
-        a, b = results["m_in"][r], results["m_out"][r]
-        print(f"{r:>7g}m | {100 * a['iou']:8.2f} {100 * a['precision']:6.2f} {100 * a['recall']:6.2f} | "
-              f"{100 * b['iou']:9.2f} {100 * b['precision']:6.2f} {100 * b['recall']:6.2f}")
+    viz.class_iou_bars(results["prediction"][51.2]["iou_per_class"],
+                       reference=np.array(metrics.PAPER_TABLE1["VoxFormer-S"][51.2]["iou_per_class"]) / 100,
+                       label="tiny VoxFormer-S, this sample", reference_label="paper, SemanticKITTI val",
+                       title="per-class IoU, 51.2 m")
+    plt.savefig(out_dir / "class_iou.png", dpi=100, bbox_inches="tight")
+    plt.close("all")
+    _print_results(results, sequence)
     print(f"recording: {rrd}  (open it with: rerun {rrd})")
     print(f"figures:   {', '.join(str(p) for p in sorted(out_dir.glob('*.png')))}")
     print(f"done in {time.perf_counter() - t0:.1f} s")
     return results
 
 
-def write_figures(out_dir: Path, image, stereo, m_in, m_out, target, target_1_2, seq_dir: Path, frame: int) -> None:
-    """image.png, depth.png (and depth_error.png when the true depth exists), bev.png, bev_stage1.png."""
+def _log_attention(rec: record.Recorder, centres: np.ndarray, pixels: np.ndarray, weights: np.ndarray) -> None:
+    """A few queries (world/attention) and where their first cross-attention layer samples
+    the image (world/camera/image/attention), one colour per query, radius ~ weight."""
+    n, M, L, P, _ = pixels.shape  # (n, M, 1, P, 2)
+    colors = QUERY_COLORS[np.arange(n) % len(QUERY_COLORS)]  # (n, 3)
+    rec.log_points("world/attention", centres, colors=colors, radii=0.3)
+    per_sample = np.repeat(colors, M * L * P, axis=0)  # (n·M·L·P, 3)
+    radii = 2.0 + 8.0 * weights.reshape(-1)  # pixels: a head's P weights sum to 1
+    rec.log_image_points("world/camera/image/attention", pixels.reshape(-1, 2), colors=per_sample, radii=radii)
+
+
+def _print_results(results: dict, sequence: str) -> None:
+    print(f"Scores vs ground truth, sequence {sequence}: completion IoU of M_in (voxelized stereo depth, 1:1) "
+          f"and M_out (Θ_occ, 1:2); IoU and mIoU of VoxFormer-S (1:1)")
+    print(f"{'range':>8} | {'M_in IoU':>8} | {'M_out IoU':>9} | {'VoxFormer IoU':>13} {'mIoU':>6}")
+    for r in results["m_in"]:
+        a, b, c = results["m_in"][r], results["m_out"][r], results["prediction"][r]
+        print(f"{r:>7g}m | {100 * a['iou']:8.2f} | {100 * b['iou']:9.2f} | {100 * c['iou']:13.2f} {100 * c['miou']:6.2f}")
+
+
+def write_figures(out_dir: Path, image, stereo, m_in, m_out, prediction, target, target_1_2, seq_dir: Path, frame: int,
+                  attention_pixels) -> None:
+    """image.png, depth.png (and depth_error.png when the true depth exists), bev.png,
+    bev_stage1.png, bev_prediction.png, attention.png."""
     viz.show_image(image, title=f"cam2, frame {frame}")
     plt.savefig(out_dir / "image.png", dpi=100, bbox_inches="tight")
     plt.close("all")
@@ -133,13 +178,22 @@ def write_figures(out_dir: Path, image, stereo, m_in, m_out, target, target_1_2,
         viz.error_vs_distance(centres, err, label="stereo (SGBM)", title="median depth error vs distance")
         plt.savefig(out_dir / "depth_error.png", dpi=100, bbox_inches="tight")
         plt.close("all")
-    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
-    viz.bev(m_in, ax=axes[0], title="M_in (voxelized stereo depth)")
-    viz.bev(target, ax=axes[1], hide_ignored=True, title="ground truth (evaluated voxels)")
-    fig.savefig(out_dir / "bev.png", dpi=100, bbox_inches="tight")
-    plt.close("all")
-    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
-    viz.bev(viz.occupancy_by_truth(m_out, target_1_2), ax=axes[0], title="M_out (true class; grey: empty/unknown)")
-    viz.bev(target_1_2, ax=axes[1], hide_ignored=True, title="1:2 ground truth (evaluated voxels)")
-    fig.savefig(out_dir / "bev_stage1.png", dpi=100, bbox_inches="tight")
+    pairs = {
+        "bev.png": ((m_in, False, "M_in (voxelized stereo depth)"), (target, True, "ground truth (evaluated voxels)")),
+        "bev_stage1.png": ((viz.occupancy_by_truth(m_out, target_1_2), False, "M_out (true class; grey: empty/unknown)"),
+                           (target_1_2, True, "1:2 ground truth (evaluated voxels)")),
+        "bev_prediction.png": ((prediction, False, "VoxFormer-S prediction"), (target, True, "ground truth (evaluated voxels)")),
+    }
+    for name, panels in pairs.items():
+        fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+        for ax, (grid, hide, title) in zip(axes, panels):
+            viz.bev(grid, ax=ax, hide_ignored=hide, title=title)
+        fig.savefig(out_dir / name, dpi=100, bbox_inches="tight")
+        plt.close("all")
+    ax = viz.show_image(image, title="cross-attention samples of a few queries (layer 1, Eq. 4)")
+    for q, uv in enumerate(attention_pixels):  # (n, M, 1, P, 2)
+        ax.scatter(uv[..., 0].ravel(), uv[..., 1].ravel(), s=6, color=QUERY_COLORS[q % len(QUERY_COLORS)] / 255)
+    ax.set_xlim(0, image.shape[1])
+    ax.set_ylim(image.shape[0], 0)
+    plt.savefig(out_dir / "attention.png", dpi=100, bbox_inches="tight")
     plt.close("all")

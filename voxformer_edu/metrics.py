@@ -222,6 +222,28 @@ class RangeMetrics:
         return {r: self.per_range[r].compute() for r in sorted(self.per_range)}
 
 
+def voxel_errors(prediction, target) -> dict[str, np.ndarray]:
+    """Where a prediction is wrong, among the voxels the benchmark evaluates.
+
+    Args:
+        prediction: integer (or bool) array of shape (X, Y, Z) giving train ids 0..19
+            (bool: occupancy, which has no wrong class), indexed [x, y, z].
+        target: uint8 array of the same shape giving train ids, 255 not evaluated.
+
+    Returns:
+        {"false_positive": predicted occupied but empty, "false_negative": occupied but
+        predicted empty, "wrong_class": both occupied, classes differ}: bool arrays of the
+        shape, disjoint, all False where the target is 255.
+    """
+    prediction, target = np.asarray(prediction), np.asarray(target)
+    if prediction.shape != target.shape:
+        raise ValueError(f"voxel_errors: prediction {prediction.shape} and target {target.shape} differ in shape")
+    evaluated = target != kitti.IGNORE
+    truth, occupied = evaluated & (target != 0), evaluated & (prediction != 0)
+    return {"false_positive": occupied & ~truth, "false_negative": truth & ~occupied,
+            "wrong_class": occupied & truth & (prediction != target)}
+
+
 def evaluate_predictions(dataset_root, predictions_root, sequences, ranges=DEFAULT_RANGES) -> dict:
     """Score exported predictions against the SSC ground truth, like the benchmark's script.
 

@@ -25,6 +25,8 @@ from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, GRID_SHAPE, IGNORE, N
 IGNORED_COLOR = (200, 200, 200)  # RGB of voxels labelled 255 (light grey)
 OCCUPIED_COLOR = (90, 90, 90)  # RGB of occupied voxels of a bool grid, which carry no class
 BACKGROUND_COLOR = (255, 255, 255)  # RGB of columns with nothing occupied
+ERROR_COLORS = {"false_positive": (230, 30, 30), "false_negative": (30, 90, 230),
+                "wrong_class": (240, 160, 0)}  # RGB of `metrics.voxel_errors`' kinds
 
 # Colour of every uint8 label value: train ids 0..19 and 255 (ignored); 20..254 never occur.
 _PALETTE = np.zeros((256, 3), dtype=np.uint8)
