@@ -8,9 +8,10 @@ The validation sequences are generated, not committed (about 4 s a labelled fram
     python scripts/validate_checkpoints.py --dataset data/synth
 
 Rows: the raw-depth baseline (M_in, the voxelized stereo depth, as a prediction without
-semantics; on the benchmark grid and pooled to 1:2), stage 1's M_out (1:2 grid, completion
-only), LMSCNet* (the stage-1 network with a 20-class head on M_in) and VoxFormer-S; every
-score on the benchmark grid 256 x 256 x 32 except the two at 1:2.
+semantics; on the benchmark grid and pooled to 1:2), stage 1's M_out (completion only: on its
+1:2 grid, upsampled to the benchmark grid, and first pooled to VoxFormer-S's query grid),
+LMSCNet* (the stage-1 network with a 20-class head on M_in) and VoxFormer-S; every score on
+the benchmark grid 256 x 256 x 32 except the two at 1:2.
 """
 
 from __future__ import annotations
@@ -21,8 +22,10 @@ from pathlib import Path
 
 import torch
 
-from voxformer_edu import metrics, train
+from voxformer_edu import geometry, metrics, train
 from voxformer_edu.kitti import CLASS_NAMES
+from voxformer_edu.model import upsample_to_benchmark
+from voxformer_edu.occupancy import predict_occupancy
 
 ROOT = Path(__file__).resolve().parent.parent
 CHECKPOINTS = {
@@ -35,21 +38,40 @@ VALIDATION = {"seed": 2, "sequences": ["08", "09"], "frames": 50}  # `voxformer-
 
 def validate(dataset, sequences) -> dict:
     """`metrics.results_to_json` dicts on the sequences: "m_in" (256 x 256 x 32), "m_in_1_2" and
-    "m_out" (stage 1's grid, 128 x 128 x 16), "lmscnet" and "voxformer_s"."""
+    "m_out" (stage 1's grid, 128 x 128 x 16), "m_out_full" and "m_out_query_grid" (256 x 256 x
+    32, see `m_out_on_benchmark_grid`), "lmscnet" and "voxformer_s"."""
     stage1 = train.load_model(ROOT / CHECKPOINTS["stage1"], 1)
     frames = train.Stage1Frames(dataset, sequences, progress=False, full_target=True)
     occupancy = train.evaluate_stage1(stage1, frames)
     results = {"m_in": occupancy["m_in_full"], "m_in_1_2": occupancy["m_in"], "m_out": occupancy["m_out"]}
+    query_grid = train.load_model(ROOT / CHECKPOINTS["voxformer_s"], 2).config.query_grid
+    results["m_out_full"], results["m_out_query_grid"] = m_out_on_benchmark_grid(stage1, frames, query_grid)
     results["lmscnet"] = train.evaluate_checkpoint(ROOT / CHECKPOINTS["lmscnet"], dataset, sequences, device="cpu")
     results["voxformer_s"] = train.evaluate_checkpoint(ROOT / CHECKPOINTS["voxformer_s"], dataset, sequences,
                                                        stage1_checkpoint=ROOT / CHECKPOINTS["stage1"], device="cpu")
     return {name: metrics.results_to_json(r) for name, r in results.items()}
 
 
+@torch.no_grad()
+def m_out_on_benchmark_grid(stage1, frames, query_grid) -> tuple[dict, dict]:
+    """Completion scores on the benchmark grid of M_out (nearest-upsampled from 1:2) and of
+    M_out max-pooled to VoxFormer's query grid first (what its proposals can resolve)."""
+    full, pooled = metrics.RangeMetrics(), metrics.RangeMetrics()
+    for item in frames:
+        m_out = predict_occupancy(stage1(torch.from_numpy(item["m_in"])[None]))  # (1, 128, 128, 16)
+        factor = tuple(n // q for n, q in zip(m_out.shape[1:], query_grid))
+        target = item["target"][None]  # (1, 256, 256, 32)
+        full.add_batch(upsample_to_benchmark(m_out).to(torch.uint8), target)
+        pooled.add_batch(upsample_to_benchmark(geometry.downsample_occupancy(m_out, factor)).to(torch.uint8), target)
+    return full.compute(), pooled.compute()
+
+
 def tables(results: dict) -> str:
     """Markdown: IoU / mIoU per range, then per-class IoU at 51.2 m, beside the paper's."""
     names = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at 1:2 (no semantics)",
              "m_out": "stage 1 M_out (1:2, no semantics)",
+             "m_out_full": "stage 1 M_out upsampled to 1:1 (no semantics)",
+             "m_out_query_grid": "M_out pooled to VoxFormer's 0.8 m queries, on 1:1",
              "lmscnet": "LMSCNet* (Θ_occ + 20-class head on M_in)", "voxformer_s": "VoxFormer-S (tiny)"}
     ranges = ("12.8", "25.6", "51.2")
     lines = ["| model | " + " | ".join(f"IoU {r} m" for r in ranges) + " | " + " | ".join(f"mIoU {r} m" for r in ranges) + " |",
