@@ -939,7 +939,6 @@ def predict_labels(checkpoint, dataset, sequences, out, stage1_checkpoint=None, 
         return _predict_labels_from_depth(model_from_state(state, 1, device), dataset, sequences, out, depth_dir, progress)
     model = model_from_state(state, 2, device, source=str(checkpoint))
     if stage1_checkpoint is None and proposals_dir is None:
-        cfg = config_of(state)
         stage1_checkpoint, proposals_dir = cfg.stage1_checkpoint, cfg.proposals_dir
     if stage1_checkpoint is not None and proposals_dir is not None:
         raise ValueError("predict_labels: pass stage1_checkpoint or proposals_dir, not both")
