@@ -196,14 +196,15 @@ def test_only_proposals_in_view_read_the_image(tiny_s, ijk, seen):
     assert torch.allclose(before, after) != seen
 
 
-def test_attention_samples_start_on_the_ring_around_the_projected_centre(tiny_s):
+def test_predict_with_attention_samples_on_the_ring_around_the_projected_centre(tiny_s):
     """At initialisation the first cross-attention layer samples point i of head h at
     (i + 1) feature-map pixels from the reference point P(p, t), in direction 2πh/M, with
     uniform weights; the reference is the voxel centre through P2 · Tr (float64 here)."""
     images, P2, Tr, l2f = inputs(tiny_s.config, B=1)
     m_out = torch.zeros(1, 64, 64, 8, dtype=torch.bool)
     m_out[0, 20, 32, 2] = m_out[0, 0, 0, 2] = True  # ahead of the camera; beside the car, unseen
-    out = tiny_s.attention_samples(images, P2, Tr, l2f, m_out)
+    labels, out = tiny_s.predict_with_attention(images, P2, Tr, l2f, m_out)
+    assert torch.equal(labels, tiny_s.predict(images, P2, Tr, l2f, m_out))  # the same forward pass
     c = tiny_s.config
     assert out["pixels"].shape == (1, 1, 2, c.heads, 1, c.points, 2) and out["hit"].tolist() == [[[False, True]]]
     centre = out["centres"][0, 1].double()  # index order: (0, 0, 2) first, then (20, 32, 2)

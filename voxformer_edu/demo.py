@@ -102,8 +102,8 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stag
             # mask tokens, self-attention, a class per voxel
             inputs = (torch.from_numpy(image)[None, None], torch.from_numpy(P2)[None], torch.from_numpy(Tr)[None],
                       torch.eye(4, dtype=torch.float64)[None, None])  # images (1, 1, H, W, 3), P2, Tr, lidar_to_frame
-            samples = voxformer.attention_samples(*inputs, m_out)
-            prediction = voxformer.predict(*inputs, m_out)[0].numpy().astype(np.uint8)  # (256, 256, 32)
+            prediction, samples = voxformer.predict_with_attention(*inputs, m_out)
+            prediction = prediction[0].numpy().astype(np.uint8)  # (256, 256, 32)
             m_out = m_out[0].numpy()
             scores["m_in"].add_batch(m_in.astype(np.uint8), target)  # class 1 = "occupied": completion only
             scores["m_out"].add_batch(m_out.astype(np.uint8), item["target_1_2"])
@@ -118,8 +118,8 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stag
             centres = samples["centres"][0][samples["mask"][0]].numpy()  # (Np, 3)
             rec.log_points("world/proposals", centres, colors=np.array([20, 20, 20], np.uint8), radii=0.15)
             picked = attention_queries(centres, samples["hit"][0, 0][samples["mask"][0]].numpy())
-            _log_attention(rec, centres[picked], samples["pixels"][0, 0, picked].numpy(),
-                           samples["weights"][0, 0, picked].numpy())
+            picked_pixels = samples["pixels"][0, 0, picked].numpy()  # (n, M, 1, P, 2)
+            _log_attention(rec, centres[picked], picked_pixels, samples["weights"][0, 0, picked].numpy())
             rec.log_voxels("world/prediction", prediction)
             rec.log_voxels("world/ground_truth", target)
             for name, grid in metrics.voxel_errors(prediction, target).items():
@@ -127,7 +127,7 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stag
 
             if i == 0:
                 write_figures(out_dir, image, stereo, m_in, m_out, prediction, target, item["target_1_2"], seq_dir,
-                              frame, samples["pixels"][0, 0, picked].numpy())
+                              frame, picked_pixels)
     results = {name: m.compute() for name, m in scores.items()}
     viz.class_iou_bars(results["prediction"][51.2]["iou_per_class"],
                        reference=np.array(metrics.PAPER_TABLE1["VoxFormer-S"][51.2]["iou_per_class"]) / 100,

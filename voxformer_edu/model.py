@@ -43,6 +43,7 @@ never reads: 43,051,924 + 14,964,736 = 58,016,660, within 0.2 % of 57.90 M.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 
 import torch
@@ -320,14 +321,16 @@ class VoxFormer(nn.Module):
         return self.head(voxels, grid)  # (B, n_classes, X, Y, Z)
 
     @torch.no_grad()
-    def attention_samples(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor,
-                          m_out: Tensor | Proposals) -> dict[str, Tensor]:
-        """Where the first cross-attention layer (Eq. 4) samples the images, for figures and
-        recordings: steps 1-2 of `forward`, then `DeformableCrossAttention.sampling`.
+    def predict_with_attention(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor,
+                               m_out: Tensor | Proposals) -> tuple[Tensor, dict[str, Tensor]]:
+        """`predict`, and where its first cross-attention layer (Eq. 4) sampled the images,
+        for figures and recordings: one forward pass, whose first layer's inputs are caught
+        on the way and handed to `DeformableCrossAttention.sampling`.
 
         Arguments as in `forward`; runs without gradients in the model's current mode.
 
         Returns:
+            labels: as `predict`, int64 (B, 256, 256, 32);
             dict of
             "centres": (B, Np, 3) the proposals' voxel centres, metres, current LiDAR frame;
             "mask": bool (B, Np), True for real proposals (False: padding);
@@ -336,20 +339,28 @@ class VoxFormer(nn.Module):
             "weights": (B, T, Np, M, 1, P) their attention weights (each head sums to 1);
             "hit": bool (B, T, Np), the views a proposal projects into.
         """
-        images, P2, Tr, lidar_to_frame = self._prepare_inputs(images, P2, Tr, lidar_to_frame)
-        H, W = images.shape[2:4]
-        # 1. Image features F^2D, for their sizes.
-        features = self.image_features(images)  # (B, T, d, Hf, Wf)
-        # 2. Query proposals, embeddings, centres.
-        proposals = self.propose(m_out)
-        x, pos = self.queries(proposals)  # (B, Np, d), (B, Np, d)
-        centres = self.voxel_centres[proposals.index]  # (B, Np, 3)
-        # 3. The first layer's sampling locations, normalised -> pixels (`geometry.normalize_pixels` inverted).
-        shapes = torch.tensor([tuple(features.shape[-2:])], device=x.device)  # (1, 2) as (Hf, Wf)
-        locations, weights, hit = self.cross_layers[0].attn.sampling(
-            x, pos, centres, shapes, P2, Tr, lidar_to_frame, (H, W), proposals.mask)
+        attn = self.cross_layers[0].attn
+        seen = {}
+
+        def keep_inputs(module, args, kwargs):
+            bound = inspect.signature(module.forward).bind(*args, **kwargs)
+            bound.apply_defaults()
+            seen.update(bound.arguments)
+
+        # 1. The forward pass, keeping the first cross-attention's arguments.
+        handle = attn.register_forward_pre_hook(keep_inputs, with_kwargs=True)
+        try:
+            labels = self.predict(images, P2, Tr, lidar_to_frame, m_out)
+        finally:
+            handle.remove()
+        # 2. Its sampling locations, normalised -> pixels (`geometry.normalize_pixels` inverted).
+        features, (H, W) = seen["features"], seen["image_hw"]
+        shapes = torch.tensor([tuple(f.shape[-2:]) for f in features], device=labels.device)  # (L, 2) as (H_l, W_l)
+        locations, weights, hit = attn.sampling(seen["query"], seen["query_pos"], seen["reference_points"], shapes,
+                                                seen["P2"], seen["Tr"], seen["lidar_to_frame"], (H, W), seen["mask"])
         pixels = locations * torch.tensor([W, H], dtype=locations.dtype, device=locations.device) - 0.5  # (B, T, Np, M, 1, P, 2)
-        return {"centres": centres, "mask": proposals.mask, "pixels": pixels, "weights": weights, "hit": hit}
+        return labels, {"centres": seen["reference_points"], "mask": seen["mask"], "pixels": pixels,
+                        "weights": weights, "hit": hit}
 
     @torch.no_grad()
     def predict(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor, m_out: Tensor | Proposals) -> Tensor:

@@ -893,15 +893,21 @@ def predict_proposals(checkpoint, dataset, sequences, out, depth_dir: str = "dep
     """
     stage1 = load_model(checkpoint, 1, _device(device))
     written = []
+    for item in _depth_items(dataset, sequences, depth_dir, "stage 1", progress):
+        path = proposals_path(out, item["sequence"], item["frame"])
+        write_proposals(path, occupancy_of(stage1, item))
+        written.append(path)
+    return written
+
+
+def _depth_items(dataset, sequences, depth_dir: str, desc: str, progress: bool):
+    """Items with depth maps (no images) of `predict_*`'s frames, sequence by sequence: the
+    labelled ones of a sequence with a voxels/ folder, else every 5th."""
     for sequence in sequences:
         frames = SemanticKittiSSC(dataset, [sequence], depth_dir=depth_dir, images=False,
                                   targets=_has_labels(dataset, sequence))
-        for i in tqdm(range(len(frames)), desc=f"stage 1, sequence {sequence}", unit="frame", disable=not progress):
-            item = frames[i]
-            path = proposals_path(out, item["sequence"], item["frame"])
-            write_proposals(path, occupancy_of(stage1, item))
-            written.append(path)
-    return written
+        for i in tqdm(range(len(frames)), desc=f"{desc}, sequence {sequence}", unit="frame", disable=not progress):
+            yield frames[i]
 
 
 @torch.no_grad()
@@ -955,13 +961,9 @@ def predict_labels(checkpoint, dataset, sequences, out, stage1_checkpoint=None, 
 def _predict_labels_from_depth(model, dataset, sequences, out, depth_dir, progress) -> list[Path]:
     """`predict_labels` of the semantic stage-1 baseline: M_in of every frame's depth map."""
     written = []
-    for sequence in sequences:
-        frames = SemanticKittiSSC(dataset, [sequence], depth_dir=depth_dir, images=False,
-                                  targets=_has_labels(dataset, sequence))
-        for i in tqdm(range(len(frames)), desc=f"LMSCNet*, sequence {sequence}", unit="frame", disable=not progress):
-            item = frames[i]
-            batch = {"m_in": torch.from_numpy(m_in_of(item))[None], "sequence": [item["sequence"]], "frame": [item["frame"]]}
-            written.append(_write_prediction(out, model, batch))
+    for item in _depth_items(dataset, sequences, depth_dir, "LMSCNet*", progress):
+        batch = {"m_in": torch.from_numpy(m_in_of(item))[None], "sequence": [item["sequence"]], "frame": [item["frame"]]}
+        written.append(_write_prediction(out, model, batch))
     return written
 
 
