@@ -6,7 +6,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from voxformer_edu import data, kitti
-from voxformer_edu.synth import calibration
+from voxformer_edu.kitti import sequence_00_calibration as calibration
 
 P2 = calibration()["P2"]  # KITTI odometry sequence 00
 

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from voxformer_edu import kitti, losses, train
-from voxformer_edu.synth import calibration
+from voxformer_edu.kitti import sequence_00_calibration as calibration
 
 SAMPLE = Path(__file__).resolve().parent.parent / "data_samples"
 STAGE1 = Path(__file__).resolve().parent.parent / "checkpoints" / "stage1_tiny" / "model.pt"

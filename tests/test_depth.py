@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from voxformer_edu import depth
-from voxformer_edu.synth import calibration
+from voxformer_edu.kitti import sequence_00_calibration as calibration
 
 CALIB = calibration()  # KITTI odometry sequence 00 (tests/test_synth.py checks every number)
 P2, P3 = CALIB["P2"], CALIB["P3"]

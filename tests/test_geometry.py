@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from voxformer_edu import geometry, kitti
-from voxformer_edu.synth import calibration
+from voxformer_edu.kitti import sequence_00_calibration as calibration
 
 CALIB = calibration()  # KITTI odometry sequence 00 (tests/test_synth.py checks every number)
 P2, TR = CALIB["P2"], CALIB["Tr"]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from voxformer_edu import kitti
-from voxformer_edu.synth import calibration
+from voxformer_edu.kitti import sequence_00_calibration as calibration
 
 def random_grid(seed, p=0.3):
     return np.random.default_rng(seed).random(kitti.GRID_SHAPE) < p

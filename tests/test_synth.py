@@ -24,7 +24,7 @@ def _files(root):
 
 
 def test_calibration_is_kitti_sequence_00(tmp_path):
-    calib = synth.calibration()
+    calib = kitti.sequence_00_calibration()
     # every number as published for KITTI odometry sequence 00 (DESIGN.md §3)
     expected = {
         "P0": [[718.856, 0, 607.1928, 0], [0, 718.856, 185.2157, 0], [0, 0, 1, 0]],
@@ -129,7 +129,7 @@ def test_true_depth_matches_projection_of_a_known_point():
     wall = synth.Primitives.single(synth.BOX, (8.0, 0.0, synth.GROUND_Z + 1.5), (0.1, 1.5, 1.5), 0.0, 50)
     scene.add_static(wall)
     _, _, depth = synth.render_frame(scene, 0, CFG)
-    calib = synth.calibration()
+    calib = kitti.sequence_00_calibration()
     ys, zs = np.meshgrid([-1.0, 0.0, 0.7], [-0.5, 0.3, 0.9])
     pts = np.stack([np.full(ys.size, 7.9), ys.ravel(), synth.GROUND_Z + 1.5 + zs.ravel()], -1)
     uv, d = geometry.project_to_image(pts, calib["P2"], calib["Tr"])

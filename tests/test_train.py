@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from voxformer_edu import kitti, train
-from voxformer_edu.synth import calibration
+from voxformer_edu.kitti import sequence_00_calibration as calibration
 
 
 @pytest.fixture(scope="module")

@@ -32,6 +32,38 @@ LABELLED_EVERY = 5  # the SSC ground truth exists for every 5th frame
 IGNORE = 255  # train id of voxels that no metric or loss looks at
 
 # ----------------------------------------------------------------------------------------
+# Calibration: KITTI odometry sequence 00, row-major 3x4 matrices (pixels; Tr in metres).
+
+SEQUENCE_00_CALIB = {
+    "P0": (718.856, 0.0, 607.1928, 0.0, 0.0, 718.856, 185.2157, 0.0, 0.0, 0.0, 1.0, 0.0),
+    "P1": (718.856, 0.0, 607.1928, -386.1448, 0.0, 718.856, 185.2157, 0.0, 0.0, 0.0, 1.0, 0.0),
+    "P2": (718.856, 0.0, 607.1928, 45.38225, 0.0, 718.856, 185.2157, -0.1130887, 0.0, 0.0, 1.0, 0.003779761),
+    "P3": (718.856, 0.0, 607.1928, -337.2877, 0.0, 718.856, 185.2157, 2.369057, 0.0, 0.0, 1.0, 0.004915215),
+    "Tr": (
+        4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02,
+        -7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02,
+        9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01,
+    ),
+}
+
+
+def sequence_00_calibration() -> dict[str, np.ndarray]:
+    """KITTI odometry sequence 00's calibration in `read_calib`'s format: the camera of the
+    generated scenes (`synth`) and of the tests.
+
+    Returns:
+        dict with "P0".."P3": float64 arrays of shape (3, 4) giving the rectified
+        projection matrices (pixels), and "Tr": float64 array of shape (4, 4) giving the
+        LiDAR -> rectified camera-0 transform (metres).
+    """
+    calib = {k: np.array(v, dtype=np.float64).reshape(3, 4) for k, v in SEQUENCE_00_CALIB.items()}  # (3, 4)
+    tr = np.eye(4)
+    tr[:3] = calib["Tr"]
+    calib["Tr"] = tr
+    return calib
+
+
+# ----------------------------------------------------------------------------------------
 # Classes
 
 CLASS_NAMES = (

@@ -75,39 +75,10 @@ from voxformer_edu import kitti
 from voxformer_edu.depth import stereo_depth
 from voxformer_edu.geometry import split_projection, voxelize
 
-# ----------------------------------------------------------------------------------------
-# Calibration: KITTI odometry sequence 00, row-major 3x4 matrices (pixels; Tr in metres).
-
-CALIB_SEQ00 = {
-    "P0": (718.856, 0.0, 607.1928, 0.0, 0.0, 718.856, 185.2157, 0.0, 0.0, 0.0, 1.0, 0.0),
-    "P1": (718.856, 0.0, 607.1928, -386.1448, 0.0, 718.856, 185.2157, 0.0, 0.0, 0.0, 1.0, 0.0),
-    "P2": (718.856, 0.0, 607.1928, 45.38225, 0.0, 718.856, 185.2157, -0.1130887, 0.0, 0.0, 1.0, 0.003779761),
-    "P3": (718.856, 0.0, 607.1928, -337.2877, 0.0, 718.856, 185.2157, 2.369057, 0.0, 0.0, 1.0, 0.004915215),
-    "Tr": (
-        4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02,
-        -7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02,
-        9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01,
-    ),
-}
 IMAGE_SIZE = (1241, 376)  # (W, H) pixels of a raw KITTI colour image
 LIDAR_HEIGHT = 1.73  # metres from the road surface up to the LiDAR (KITTI's velodyne)
 GROUND_Z = -LIDAR_HEIGHT  # world z of the road surface
 FRAME_DT = 0.1  # seconds between frames (10 Hz)
-
-
-def calibration() -> dict[str, np.ndarray]:
-    """KITTI odometry sequence 00's calibration in `kitti.read_calib`'s format.
-
-    Returns:
-        dict with "P0".."P3": float64 arrays of shape (3, 4) giving the rectified
-        projection matrices (pixels), and "Tr": float64 array of shape (4, 4) giving the
-        LiDAR -> rectified camera-0 transform (metres).
-    """
-    calib = {k: np.array(v, dtype=np.float64).reshape(3, 4) for k, v in CALIB_SEQ00.items()}  # (3, 4)
-    tr = np.eye(4)
-    tr[:3] = calib["Tr"]
-    calib["Tr"] = tr
-    return calib
 
 
 # ----------------------------------------------------------------------------------------
@@ -764,7 +735,7 @@ class Scene:
     def camera_poses(self) -> np.ndarray:
         """Camera-0 poses of the sequence's frames in frame 0's camera-0 coordinates (KITTI's
         poses.txt): float64 (n_frames, 4, 4), Tr · L_f · inv(Tr) for LiDAR poses L_f."""
-        tr = calibration()["Tr"]
+        tr = kitti.sequence_00_calibration()["Tr"]
         return tr @ self.lidar_poses[: self.n_frames] @ np.linalg.inv(tr)
 
 
@@ -1784,7 +1755,7 @@ def _camera(scene, frame, key, size):
         K^-1 [u, v, 1] rotated (their camera-z component is 1, so a hit distance along them
         is the depth).
     """
-    calib = calibration()
+    calib = kitti.sequence_00_calibration()
     K, t = split_projection(calib[key])
     world_from_cam0 = scene.lidar_poses[frame] @ np.linalg.inv(calib["Tr"])
     rot = world_from_cam0[:3, :3]
@@ -2182,7 +2153,7 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
         Path of the sequence folder.
     """
     cfg = config or SynthConfig()
-    calib = calibration()
+    calib = kitti.sequence_00_calibration()
     if not 0 <= int(sequence_id) <= 99:
         raise ValueError(f"generate_sequence: sequence_id must lie in 0..99, got {sequence_id}")
     seq = kitti.sequence_dir(out_root, int(sequence_id))
