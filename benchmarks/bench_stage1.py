@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from measure import machine, peak_mb, reset_peak
 
-from voxformer_edu import kitti, queries, synth, train
+from voxformer_edu import checkpoint, evaluation, kitti, pipeline, queries, synth
 from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet, predict_occupancy
 
 
@@ -62,10 +62,10 @@ def main() -> None:
         return
     for seq in args.sequences:
         ensure_validation(Path(args.dataset), seq, frames=50, seed=2)
-    state = train.load_checkpoint(args.checkpoint)
-    model = train.load_model(args.checkpoint)
-    frames = train.Stage1Frames(args.dataset, args.sequences, progress=False)
-    scores = train.evaluate_stage1(model, frames)
+    state = checkpoint.load_checkpoint(args.checkpoint)
+    model = pipeline.load_model(args.checkpoint, kind="occupancy")
+    frames = pipeline.Stage1Frames(args.dataset, args.sequences, progress=False)
+    scores = evaluation.evaluate_stage1(model, frames)
 
     print(f"Machine: {machine()}\n")
     print(f"Stage-1 completion at 1:2 (128 x 128 x 16) on sequence(s) {', '.join(args.sequences)}, "

@@ -34,10 +34,11 @@ import torch
 
 from measure import machine, peak_mb, reset_peak
 
-from voxformer_edu import geometry, losses, model, queries, train
+from voxformer_edu import geometry, kitti, losses, model, pipeline, queries
 from voxformer_edu.attention import deformable_attention_core, deformable_attention_core_3d
 from voxformer_edu.data import SemanticKittiSSC
-from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet, predict_occupancy
+from voxformer_edu.geometry import Camera
+from voxformer_edu.grid import QUERY_GRID
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / "data_samples"
@@ -85,12 +86,10 @@ def core_cost(dims: int, n_queries: int, repeats: int) -> dict:
 def _frame0(depth: bool) -> dict:
     """Frame 0 of the sample as a batch of 1; with `depth`, also M_in from its stereo depth (Eq. 1)."""
     item = SemanticKittiSSC(SAMPLE, ["00"], depth_dir="depth" if depth else None)[0]
-    m_in = geometry.voxelize(geometry.depth_to_lidar(item["depth"], item["P2"], item["Tr"])) if depth else None
+    m_in = geometry.depth_to_m_in(item["depth"], item["P2"], item["Tr"]) if depth else None
     return {
         "images": torch.from_numpy(item["images"])[None],  # (1, 1, 370, 1220, 3) uint8
-        "P2": torch.from_numpy(item["P2"])[None].float(),  # (1, 3, 4)
-        "Tr": torch.from_numpy(item["Tr"])[None].float(),  # (1, 4, 4)
-        "lidar_to_frame": torch.from_numpy(item["lidar_to_frame"])[None].float(),  # (1, 1, 4, 4)
+        "camera": Camera.from_calib(item, kitti.IMAGE_CROP, item["lidar_to_frame"]),  # B = 1, T = 1
         "target": torch.from_numpy(item["target"])[None],  # (1, 256, 256, 32) uint8
         "m_in": m_in,  # bool (256, 256, 32) or None
     }
@@ -98,15 +97,12 @@ def _frame0(depth: bool) -> dict:
 
 def _proposals(strategy: str, ratio: float | None, frame: dict) -> queries.Proposals:
     """Proposals on the 128 x 128 x 16 query grid for frame 0 of the sample."""
-    grid = torch.zeros(1, *queries.QUERY_GRID, dtype=torch.bool)
+    grid = torch.zeros(1, *QUERY_GRID.shape, dtype=torch.bool)
     if strategy != "occupancy":
         return queries.propose(grid, strategy, ratio, generator=torch.Generator().manual_seed(0))
     # Stage 1 on the frame's stereo depth: the committed Θ_occ applied to M_in.
-    net = OccupancyNet(OccupancyConfig.tiny())
-    net.load_state_dict(train.load_checkpoint(STAGE1)["model"])
-    with torch.no_grad():
-        m_out = predict_occupancy(net.eval()(torch.from_numpy(frame["m_in"])[None]))  # (1, 128, 128, 16)
-    return queries.propose(m_out)
+    m_out = pipeline.occupancy_of(pipeline.load_model(STAGE1, kind="occupancy"), frame["m_in"])  # (128, 128, 16)
+    return queries.propose(m_out[None])
 
 
 def stage2_cost(strategy: str, ratio: float | None, training: bool) -> dict:
@@ -120,7 +116,7 @@ def stage2_cost(strategy: str, ratio: float | None, training: bool) -> dict:
     frame = _frame0(depth=strategy == "occupancy")
     proposals = _proposals(strategy, ratio, frame)
     net = model.VoxFormer(model.VoxFormerConfig.paper())  # random weights
-    inputs = (frame["images"], frame["P2"], frame["Tr"], frame["lidar_to_frame"], proposals)
+    inputs = (frame["images"], frame["camera"], proposals)
     result = {"proposals": int(proposals.count[0])}
     phase = ["forward"]  # where the step is, for a case that runs out of memory
     try:
@@ -134,8 +130,7 @@ def stage2_cost(strategy: str, ratio: float | None, training: bool) -> dict:
             t0 = time.perf_counter()
             logits = net(*inputs)  # (1, 20, 256, 256, 32)
             phase[0] = "loss"
-            loss = (losses.ce_ssc_loss(logits, target, weights) + losses.sem_scal_loss(logits, target)
-                    + losses.geo_scal_loss(logits, target))
+            loss = losses.ssc_loss(logits, target, weights)["loss"]
             phase[0] = "backward"
             loss.backward()
             phase[0] = "optimiser step"

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from voxformer_edu import geometry, metrics, train
+from voxformer_edu import evaluation, geometry, metrics, pipeline
 from voxformer_edu.kitti import CLASS_NAMES
 from voxformer_edu.model import upsample_to_benchmark
 from voxformer_edu.occupancy import predict_occupancy
@@ -40,15 +40,15 @@ def validate(dataset, sequences) -> dict:
     """`metrics.results_to_json` dicts on the sequences: "m_in" (256 x 256 x 32), "m_in_1_2" and
     "m_out" (stage 1's grid, 128 x 128 x 16), "m_out_full" and "m_out_query_grid" (256 x 256 x
     32, see `m_out_on_benchmark_grid`), "lmscnet" and "voxformer_s"."""
-    stage1 = train.load_model(ROOT / CHECKPOINTS["stage1"], 1)
-    frames = train.Stage1Frames(dataset, sequences, progress=False, full_target=True)
-    occupancy = train.evaluate_stage1(stage1, frames)
+    stage1 = pipeline.load_model(ROOT / CHECKPOINTS["stage1"], kind="occupancy")
+    frames = pipeline.Stage1Frames(dataset, sequences, progress=False, full_target=True)
+    occupancy = evaluation.evaluate_stage1(stage1, frames)
     results = {"m_in": occupancy["m_in_full"], "m_in_1_2": occupancy["m_in"], "m_out": occupancy["m_out"]}
-    query_grid = train.load_model(ROOT / CHECKPOINTS["voxformer_s"], 2).config.query_grid
+    query_grid = pipeline.load_model(ROOT / CHECKPOINTS["voxformer_s"], kind="voxformer-s").config.query_grid
     results["m_out_full"], results["m_out_query_grid"] = m_out_on_benchmark_grid(stage1, frames, query_grid)
-    results["lmscnet"] = train.evaluate_checkpoint(ROOT / CHECKPOINTS["lmscnet"], dataset, sequences, device="cpu")
-    results["voxformer_s"] = train.evaluate_checkpoint(ROOT / CHECKPOINTS["voxformer_s"], dataset, sequences,
-                                                       stage1_checkpoint=ROOT / CHECKPOINTS["stage1"], device="cpu")
+    results["lmscnet"] = evaluation.evaluate_checkpoint(ROOT / CHECKPOINTS["lmscnet"], dataset, sequences, device="cpu")
+    results["voxformer_s"] = evaluation.evaluate_checkpoint(ROOT / CHECKPOINTS["voxformer_s"], dataset, sequences,
+                                                            stage1_checkpoint=ROOT / CHECKPOINTS["stage1"], device="cpu")
     return {name: metrics.results_to_json(r) for name, r in results.items()}
 
 

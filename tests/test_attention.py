@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from voxformer_edu import attention
+from voxformer_edu.geometry import Camera
 
 torch.set_num_threads(1)
 
@@ -238,7 +239,7 @@ def test_reference_points_by_hand():
     points = torch.tensor([[[10.0, 0.5, 0.3], [-10.0, 0.0, 0.0], [10.0, 40.0, 0.0]]], dtype=torch.float64)
     P2, Tr = camera()
     l2f = torch.stack([torch.eye(4, dtype=torch.float64), shift(-1.0)])[None]  # (1, 2, 4, 4)
-    ref, hit = attention.project_reference_points(points, P2, Tr, l2f, IMAGE_HW)
+    ref, hit = Camera(P2, Tr, l2f, IMAGE_HW).project(points)
     assert ref.shape == (1, 2, 3, 2) and hit.tolist() == [[[True, False, False], [True, False, False]]]
     for t, y in ((0, 0.5), (1, 1.5)):  # frame 1's LiDAR is 1 m to the right: the point is at y + 1
         u, v = 50 * (0.05 - y) / 10 + 64, -50 * 0.3 / 10 + 32
@@ -258,7 +259,7 @@ def test_cross_attention_samples_at_the_projected_voxel_centre():
     points = torch.tensor([[[10.0, 0.5, 0.3], [20.0, -2.0, 1.0], [8.0, 1.0, -0.5]]], dtype=torch.float64)
     P2, Tr = camera()
     same_frame = torch.eye(4, dtype=torch.float64)[None, None]
-    out = attn(torch.randn(1, 3, 2, dtype=torch.float64), None, points, features, P2, Tr, same_frame, IMAGE_HW)
+    out = attn(torch.randn(1, 3, 2, dtype=torch.float64), None, points, features, Camera(P2, Tr, same_frame, IMAGE_HW))
     x, y, z = points[0].T
     u, v = 50 * (0.05 - y) / x + 64, -50 * z / x + 32  # full P2: camera 2 sits 5 cm beside camera 0
     col, row = (u + 0.5) / 128 * Wf - 0.5, (v + 0.5) / 64 * Hf - 0.5  # same point in feature pixels
@@ -295,13 +296,13 @@ def test_cross_attention_average_over_hit_views():
     )[None]
     l2f = torch.stack([torch.eye(4, dtype=torch.float64), shift(6.0)])[None]  # (1, 2, 4, 4)
     P2, Tr = camera()
-    _, hit = attention.project_reference_points(points, P2, Tr, l2f, IMAGE_HW)
+    _, hit = Camera(P2, Tr, l2f, IMAGE_HW).project(points)
     assert hit[0].T.tolist() == [[True, True], [True, True], [True, False], [False, True], [False, False], [False, False]]
 
     attn = randomise(attention.DeformableCrossAttention(d=8, heads=2, levels=1, points=3).double())
     query, pos, points, features = cross_inputs(points, T=2)
-    both = attn(query, pos, points, features, P2, Tr, l2f, IMAGE_HW)
-    single = [attn(query, pos, points, [features[0][:, [t]]], P2, Tr, l2f[:, [t]], IMAGE_HW) for t in (0, 1)]
+    both = attn(query, pos, points, features, Camera(P2, Tr, l2f, IMAGE_HW))
+    single = [attn(query, pos, points, [features[0][:, [t]]], Camera(P2, Tr, l2f[:, [t]], IMAGE_HW)) for t in (0, 1)]
     torch.testing.assert_close(both[0, :2], (single[0][0, :2] + single[1][0, :2]) / 2, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(both[0, 2], single[0][0, 2], rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(both[0, 3], single[1][0, 3], rtol=1e-12, atol=1e-12)
@@ -322,7 +323,7 @@ def test_cross_attention_hand_value_of_eq4():
     points = torch.tensor([[[10.0, 0.0, 0.0], [10.0, -10.0, 0.0]]], dtype=torch.float64)
     l2f = torch.stack([torch.eye(4, dtype=torch.float64), shift(6.0), shift(5.0)])[None]  # point 1 is seen by frame 0 only
     P2, Tr = camera()
-    out = attn(torch.zeros(1, 2, 2, dtype=torch.float64), None, points, features, P2, Tr, l2f, IMAGE_HW)
+    out = attn(torch.zeros(1, 2, 2, dtype=torch.float64), None, points, features, Camera(P2, Tr, l2f, IMAGE_HW))
     torch.testing.assert_close(out[0], torch.stack([c.mean(0), c[0]]))
 
 
@@ -337,16 +338,16 @@ def test_cross_attention_padding():
     query, pos, _, features = cross_inputs(points, T=2, B=2, seed=6)
     mask = torch.tensor([[True] * 5, [True] * 3 + [False] * 2])
     attn = randomise(attention.DeformableCrossAttention(d=8, heads=2, levels=1, points=2).double(), seed=7)
-    out = attn(query, pos, points, features, P2, Tr, l2f, IMAGE_HW, mask)
+    out = attn(query, pos, points, features, Camera(P2, Tr, l2f, IMAGE_HW), mask)
     assert out[1, 3:].abs().max() == 0.0
     for b, n in enumerate(counts):  # each sample alone, unpadded
-        alone = attn(query[[b], :n], pos[[b], :n], points[[b], :n], [features[0][[b]]], P2[[b]], Tr[[b]], l2f[[b]], IMAGE_HW)
+        alone = attn(query[[b], :n], pos[[b], :n], points[[b], :n], [features[0][[b]]], Camera(P2[[b]], Tr[[b]], l2f[[b]], IMAGE_HW))
         torch.testing.assert_close(out[b, :n], alone[0], rtol=1e-12, atol=1e-12)
     # Whatever the padding holds changes nothing.
     query2, points2 = query.clone(), points.clone()
     query2[1, 3:] = 1e3
     points2[1, 3:] = torch.tensor([10.0, 0.0, 0.0], dtype=torch.float64)  # would hit the image
-    torch.testing.assert_close(attn(query2, pos, points2, features, P2, Tr, l2f, IMAGE_HW, mask), out, rtol=0, atol=0)
+    torch.testing.assert_close(attn(query2, pos, points2, features, Camera(P2, Tr, l2f, IMAGE_HW), mask), out, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("B, T, levels", [(1, 1, (FEAT_HW,)), (2, 3, (FEAT_HW,)), (2, 2, ((8, 16), FEAT_HW))])
@@ -356,7 +357,7 @@ def test_cross_attention_shapes_and_gradients(B, T, levels):
     attn = attention.DeformableCrossAttention(d=8, heads=2, levels=len(levels), points=3)
     P2, Tr = camera(B)
     l2f = torch.eye(4, dtype=torch.float64).expand(B, T, 4, 4)
-    out = attn(query.float(), pos.float(), points, [f.float().requires_grad_() for f in features], P2, Tr, l2f, IMAGE_HW)
+    out = attn(query.float(), pos.float(), points, [f.float().requires_grad_() for f in features], Camera(P2, Tr, l2f, IMAGE_HW))
     assert out.shape == (B, 3, 8) and out.dtype == torch.float32
     out.square().sum().backward()
     for name, p in attn.named_parameters():
@@ -368,7 +369,7 @@ def test_cross_attention_rejects_bad_features():
     query, pos, points, features = cross_inputs(torch.zeros(1, 3, 3, dtype=torch.float64), T=2)
     P2, Tr = camera()
     with pytest.raises(ValueError, match="T=1"):
-        attn(query, pos, points, features, P2, Tr, torch.eye(4, dtype=torch.float64)[None, None], IMAGE_HW)
+        attn(query, pos, points, features, Camera(P2, Tr, torch.eye(4, dtype=torch.float64)[None, None], IMAGE_HW))
 
 
 # ----------------------------------------------------------------------------------------
@@ -453,7 +454,7 @@ def test_cross_attention_layer():
     P2, Tr = camera()
     mask = torch.tensor([[True, True, False]])
     same_frame = torch.eye(4, dtype=torch.float64)[None, None]
-    args = (query.float(), pos.float(), points, [features[0].float()], P2, Tr, same_frame, IMAGE_HW)
+    args = (query.float(), pos.float(), points, [features[0].float()], Camera(P2, Tr, same_frame, IMAGE_HW))
     out = layer(*args, mask)
     assert out.shape == (1, 3, 8)
     assert out[0, 2].abs().max() == 0.0  # padding

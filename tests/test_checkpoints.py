@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from voxformer_edu import synth, train
+from voxformer_edu import checkpoint, synth
 
 ROOT = Path(__file__).resolve().parent.parent
 COMMITTED = json.loads((ROOT / "checkpoints" / "validation.json").read_text())
@@ -36,9 +36,10 @@ def validation_root(tmp_path_factory):
 def test_committed_checkpoints_load_with_weights_only():
     for name, path in COMMITTED["checkpoints"].items():
         state = torch.load(ROOT / path, map_location="cpu", weights_only=True)
-        model = train.model_from_state(state)
-        assert not model.training, name
-    assert train.config_of(torch.load(ROOT / COMMITTED["checkpoints"]["lmscnet"], weights_only=True)).semantic
+        model = checkpoint.model_from_checkpoint(state)
+        assert not model.training and state["kind"] == checkpoint.kind_of(model.config), name
+    kinds = {name: torch.load(ROOT / path, weights_only=True)["kind"] for name, path in COMMITTED["checkpoints"].items()}
+    assert kinds == {"stage1": "occupancy", "lmscnet": "lmscnet", "voxformer_s": "voxformer-s"}
 
 
 def test_validation_numbers_reproduce(validation_root):

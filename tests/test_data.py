@@ -54,7 +54,7 @@ def test_items_shapes_and_targets(root):
 
 
 def test_temporal_frames_and_poses(root):
-    ds = data.SemanticKittiSSC(root, [0], frame_offsets=data.OFFSETS_T, depth_dir=None)
+    ds = data.SemanticKittiSSC(root, [0], frame_offsets=(0, -12, -9, -6, -3), depth_dir=None)
     first = ds[0]
     assert first["frames"].tolist() == [0, 0, 0, 0, 0]  # before the start: the current frame
     item = ds[2]  # frame 10

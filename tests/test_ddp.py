@@ -18,8 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import kitti, losses, train
-from voxformer_edu.kitti import sequence_00_calibration as calibration
+from voxformer_edu import checkpoint, evaluation, kitti, losses, pipeline, train
 
 SAMPLE = Path(__file__).resolve().parent.parent / "data_samples"
 STAGE1 = Path(__file__).resolve().parent.parent / "checkpoints" / "stage1_tiny" / "model.pt"
@@ -31,7 +30,7 @@ def root(tmp_path_factory):
     root = tmp_path_factory.mktemp("ddp")
     rng = np.random.default_rng(0)
     seq_dir = kitti.sequence_dir(root, 0)
-    kitti.write_calib(seq_dir / "calib.txt", calibration())
+    kitti.write_calib(seq_dir / "calib.txt", kitti.sequence_00_calibration())
     kitti.write_poses(seq_dir / "poses.txt", np.tile(np.eye(4), (6, 1, 1)))
     for f in (0, 5):
         depth = np.full((376, 1241), 8.0 + f, np.float32)
@@ -59,13 +58,18 @@ def torchrun(args, timeout=240):
     return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
 
 
+def build(cfg):
+    """The freshly initialised model of a training config."""
+    return checkpoint.build_model(cfg.model, checkpoint.model_config(cfg.model, cfg.preset))
+
+
 def reference_stage1(cfg, frames, average: bool):
     """Stage 1 as 2 DDP ranks would train it, in one process: rank r's batch is every
     other sample of the global order; with `average` both ranks' gradients are averaged
     (what DDP does), without it rank 0 follows its own. BatchNorm's running statistics
     are rank 0's (DDP broadcasts them from rank 0 before each forward)."""
     torch.manual_seed(cfg.seed)
-    net = train.build_model(cfg)
+    net = build(cfg)
     optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     order = iter(train.EpochSampler(len(frames), cfg.seed))
     step_losses = []
@@ -96,7 +100,7 @@ def reference_stage1(cfg, frames, average: bool):
 
 def test_ddp_stage1_averages_gradients(root, tmp_path):
     out = tmp_path / "ddp"
-    run = torchrun(["-m", "voxformer_edu", "train", "--stage", "1", "--preset", "tiny", "--dataset", str(root),
+    run = torchrun(["-m", "voxformer_edu", "train", "--model", "occupancy", "--preset", "tiny", "--dataset", str(root),
                     "--train-sequences", "00", "--steps", "3", "--batch-size", "1", "--lr", "1e-2",
                     "--warmup-steps", "1", "--checkpoint-every", "2", "--seed", "3", "--out", str(out)])
     assert run.returncode == 0, run.stderr[-3000:]
@@ -105,8 +109,8 @@ def test_ddp_stage1_averages_gradients(root, tmp_path):
     checkpoint = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["step"] == 3 and checkpoint["world_size"] == 2 and len(checkpoint["rng"]) == 2
 
-    cfg = train.config_of(state)
-    frames = train.Stage1Frames(root, ["00"], progress=False)
+    cfg = train.TrainConfig(**state["train_config"])
+    frames = pipeline.Stage1Frames(root, ["00"], progress=False)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -120,18 +124,18 @@ def test_ddp_stage1_averages_gradients(root, tmp_path):
     np.testing.assert_allclose([h["loss"] for h in state["history"]], synced_losses, rtol=1e-5)
     # ...and not rank 0 on its own samples
     gap = max((state["model"][n].double() - alone[n].double()).abs().max().item()
-              for n, _ in train.build_model(cfg).named_parameters())
+              for n, _ in build(cfg).named_parameters())
     assert gap > 1e-3
 
 
 STAGE2_RUNS = """
 import sys
 import torch
-from voxformer_edu import train
+from voxformer_edu import distributed, train
 
 sample, stage1, out = sys.argv[1:]
-world = train.setup_world("cpu")  # the group outlives the three runs below
-base = dict(stage=2, dataset=sample, train_sequences=("00",), stage1_checkpoint=stage1, steps=2, warmup_steps=1,
+world = distributed.setup_world("cpu")  # the group outlives the three runs below
+base = dict(model="voxformer-s", dataset=sample, train_sequences=("00",), stage1_checkpoint=stage1, steps=2, warmup_steps=1,
             checkpoint_every=1, seed=1)
 full = train.train(train.TrainConfig.tiny(**base, val_sequences=("00",), val_every=2, out=out + "/full"), progress=False)
 part = train.TrainConfig.tiny(**base, out=out + "/part")
@@ -163,9 +167,9 @@ def test_ddp_stage2_resumes_exactly_with_replicas_in_sync(tmp_path):
     # rank 0 scored frame 0, rank 1 frame 5: their summed counts are one process scoring both
     val = [h["val"] for h in full["history"] if "val" in h]
     assert len(val) == 1
-    model = train.load_model(tmp_path / "full" / "model.pt")
-    frames = train.Stage2Frames(SAMPLE, ["00"], stage1=train.load_model(STAGE1), progress=False)
-    direct = train.evaluate_ssc(model, frames)
+    model = pipeline.load_model(tmp_path / "full" / "model.pt")
+    frames = pipeline.Stage2Frames(SAMPLE, ["00"], stage1=pipeline.load_model(STAGE1), progress=False)
+    direct = evaluation.evaluate_ssc(model, frames)
     for r, scores in val[0].items():
         for k, v in scores.items():
             assert v == pytest.approx(direct[float(r)][k], abs=1e-4), (r, k)
@@ -176,18 +180,18 @@ import sys
 from pathlib import Path
 
 import torch
-from voxformer_edu import train
+from voxformer_edu import distributed
 
-world = train.setup_world("cpu")
+world = distributed.setup_world("cpu")
 lines = []
 torch.manual_seed(world.rank)  # different weights on each rank
 try:
-    train._check_replicas(torch.nn.Linear(3, 2), world)
+    distributed.check_replicas(torch.nn.Linear(3, 2), world)
     lines.append("agree")
 except RuntimeError as exc:
     lines.append(str(exc))
 torch.manual_seed(0)  # the same weights
-train._check_replicas(torch.nn.Linear(3, 2), world)
+distributed.check_replicas(torch.nn.Linear(3, 2), world)
 lines.append("same seed agree")
 Path(sys.argv[1], f"rank{world.rank}.txt").write_text("\\n".join(lines))  # one file per rank: no interleaving
 torch.distributed.destroy_process_group()

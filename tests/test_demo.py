@@ -46,7 +46,7 @@ def test_demo_errors_name_what_is_missing(tmp_path, capsys):
         demo.run(SAMPLE, tmp_path, stage1_checkpoint=tmp_path / "none.pt")
     with pytest.raises(FileNotFoundError, match="none2.pt: checkpoint not found"):
         demo.run(SAMPLE, tmp_path, stage2_checkpoint=tmp_path / "none2.pt")
-    with pytest.raises(ValueError, match="a stage-1 checkpoint, expected stage 2"):
+    with pytest.raises(ValueError, match="a 'occupancy' checkpoint .* expected 'voxformer-s'"):
         demo.run(SAMPLE, tmp_path, stage2_checkpoint=demo.STAGE1_CHECKPOINT)
     # a corrupt label file is reported by name
     bad = tmp_path / "bad"

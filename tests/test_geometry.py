@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import geometry, kitti
+from voxformer_edu import geometry
+from voxformer_edu.grid import BENCHMARK_GRID, QUERY_GRID
 from voxformer_edu.kitti import sequence_00_calibration as calibration
 
 CALIB = calibration()  # KITTI odometry sequence 00 (tests/test_synth.py checks every number)
@@ -69,16 +70,6 @@ def test_torch_and_numpy_agree():
     np.testing.assert_allclose(uvt.numpy(), uvn, rtol=1e-12, atol=1e-9)
 
 
-def test_voxel_centres_follow_the_benchmark_convention():
-    c = geometry.voxel_centers()
-    assert c.shape == (256, 256, 32, 3)
-    np.testing.assert_allclose(c[0, 0, 0], [0.1, -25.5, -1.9])
-    np.testing.assert_allclose(c[255, 255, 31], [51.1, 25.5, 4.3])
-    np.testing.assert_allclose(c[3, 128, 10], [0.7, 0.1, 0.1])
-    q = geometry.voxel_centers((128, 128, 16), 0.4)
-    np.testing.assert_allclose(q[0, 0, 0], [0.2, -25.4, -1.8])
-
-
 def test_voxelize_by_hand():
     points = np.array(
         [
@@ -119,13 +110,11 @@ def test_poses_between_frames():
     np.testing.assert_allclose(geometry.relative_transform(poses, TR, 1, 0) @ T, np.eye(4), atol=1e-12)
 
 
-@pytest.mark.parametrize("shape", [(256, 256, 32), (128, 128, 16)])
-def test_voxel_centres_voxelize_back(shape):
-    size = 51.2 / shape[0]
-    c = geometry.voxel_centers(shape, size).reshape(-1, 3)
-    grid = geometry.voxelize(c, shape, size)
-    assert grid.all()
-    assert kitti.GRID_SHAPE == (256, 256, 32)
+@pytest.mark.parametrize("grid", [BENCHMARK_GRID, QUERY_GRID, BENCHMARK_GRID.at_shape((64, 64, 8))])
+def test_voxel_centres_voxelize_back(grid):
+    c = grid.centres().reshape(-1, 3)
+    assert geometry.voxelize(c, grid).all()
+    assert geometry.voxelize(torch.as_tensor(c), grid).all()
 
 
 def test_projection_is_batched_over_frames():

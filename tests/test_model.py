@@ -8,7 +8,8 @@ import torch.nn.functional as F
 
 from voxformer_edu import geometry, queries
 from voxformer_edu.backbone import Bottleneck, conv1x1
-from voxformer_edu.data import OFFSETS_S, OFFSETS_T
+from voxformer_edu.geometry import Camera
+from voxformer_edu.model import OFFSETS_S, OFFSETS_T
 from voxformer_edu.model import (
     RESNET50_LAYER4_PARAMETERS,
     VoxFormer,
@@ -55,6 +56,11 @@ def inputs(config, B=1, seed=0):
     )
 
 
+def cam(P2, Tr, lidar_to_frame):
+    """The `geometry.Camera` of `inputs`' matrices."""
+    return Camera(P2, Tr, lidar_to_frame, IMAGE_HW)
+
+
 def random_m_out(B, fractions, shape=(128, 128, 16), seed=0):
     """Stage-1-like occupancy (B, 128, 128, 16): sample b occupied with probability fractions[b]."""
     g = torch.Generator().manual_seed(seed)
@@ -85,12 +91,12 @@ def tiny_t():
 
 def test_presets():
     paper, tiny = VoxFormerConfig.paper(), VoxFormerConfig.tiny()
-    assert (paper.query_grid, paper.voxel_size, paper.d, paper.backbone.out_channels) == ((128, 128, 16), 0.4, 128, 128)
+    assert (paper.query_grid, paper.queries.voxel_size, paper.d, paper.backbone.out_channels) == ((128, 128, 16), 0.4, 128, 128)
     assert (paper.n_cross, paper.n_self, paper.heads, paper.points, paper.ffn_dim) == (3, 2, 8, 8, 256)
     assert paper.output_shape == (256, 256, 32) and paper.n_classes == 20 and paper.backbone.depth == 50
     assert paper.frame_offsets == OFFSETS_S and paper.n_frames == 1
     assert VoxFormerConfig.paper(temporal=True).frame_offsets == OFFSETS_T == (0, -12, -9, -6, -3)
-    assert (tiny.query_grid, tiny.voxel_size, tiny.d, tiny.backbone.out_channels) == ((64, 64, 8), 0.8, 32, 32)
+    assert (tiny.query_grid, tiny.queries.voxel_size, tiny.d, tiny.backbone.out_channels) == ((64, 64, 8), 0.8, 32, 32)
     assert tiny.output_shape == (128, 128, 16) and VoxFormerConfig.tiny(temporal=True).n_frames == 5
 
 
@@ -98,7 +104,7 @@ def test_presets():
     "overrides, message",
     [
         ({"d": 64}, "share d"),
-        ({"voxel_size": 0.2}, "spans"),
+        ({"query_grid": (64, 32, 8)}, "query_grid: .*not proportioned"),
         ({"output_shape": (100, 256, 32)}, "divide"),
         ({"frame_offsets": (-3, 0)}, "start with 0"),
     ],
@@ -150,17 +156,17 @@ def test_forward_shapes(tiny_s, tiny_t, temporal):
     model = tiny_t if temporal else tiny_s
     images, P2, Tr, l2f = inputs(model.config, B=1)
     assert images.shape[1] == (5 if temporal else 1)
-    logits = model(images, P2, Tr, l2f, random_m_out(1, [0.02]))
+    logits = model(images, cam(P2, Tr, l2f), random_m_out(1, [0.02]))
     assert logits.shape == (1, 20, 128, 128, 16) and torch.isfinite(logits).all()
 
 
 def test_temporal_model_reads_the_earlier_frames(tiny_t):
     images, P2, Tr, l2f = inputs(tiny_t.config, B=1)
     m_out = random_m_out(1, [0.02])
-    before = tiny_t(images, P2, Tr, l2f, m_out)
+    before = tiny_t(images, cam(P2, Tr, l2f), m_out)
     changed = images.clone()
     changed[:, 2] = 255 - changed[:, 2]  # frame offset -9
-    assert not torch.allclose(before, tiny_t(changed, P2, Tr, l2f, m_out))
+    assert not torch.allclose(before, tiny_t(changed, cam(P2, Tr, l2f), m_out))
 
 
 def test_batch_with_different_proposal_counts_matches_single_samples(tiny_s):
@@ -168,20 +174,20 @@ def test_batch_with_different_proposal_counts_matches_single_samples(tiny_s):
     m_out = random_m_out(2, [0.01, 0.04])
     p = tiny_s.propose(m_out)
     assert p.count[0] < p.count[1] and not p.mask[0].all()  # sample 0 is padded
-    batched = tiny_s(images, P2, Tr, l2f, m_out)
+    batched = tiny_s(images, cam(P2, Tr, l2f), m_out)
     for b in range(2):
-        alone = tiny_s(images[b : b + 1], P2[b : b + 1], Tr[b : b + 1], l2f[b : b + 1], m_out[b : b + 1])
+        alone = tiny_s(images[b : b + 1], cam(P2[b : b + 1], Tr[b : b + 1], l2f[b : b + 1]), m_out[b : b + 1])
         torch.testing.assert_close(batched[b : b + 1], alone, atol=1e-5, rtol=1e-5)
 
 
 def test_zero_proposals_are_all_mask_tokens(tiny_s):
     images, P2, Tr, l2f = inputs(tiny_s.config, B=2)
     empty = torch.zeros(2, 128, 128, 16, dtype=torch.bool)
-    logits = tiny_s(images, P2, Tr, l2f, empty)
+    logits = tiny_s(images, cam(P2, Tr, l2f), empty)
     assert logits.shape == (2, 20, 128, 128, 16) and torch.isfinite(logits).all()
     # nothing attends to the images, so the output depends on nothing but the parameters
     torch.testing.assert_close(logits[0], logits[1])
-    torch.testing.assert_close(logits, tiny_s(torch.zeros_like(images), P2, Tr, l2f, empty))
+    torch.testing.assert_close(logits, tiny_s(torch.zeros_like(images), cam(P2, Tr, l2f), empty))
 
 
 @pytest.mark.parametrize("ijk, seen", [((20, 32, 2), True), ((0, 0, 2), False)])
@@ -191,8 +197,8 @@ def test_only_proposals_in_view_read_the_image(tiny_s, ijk, seen):
     images, P2, Tr, l2f = inputs(tiny_s.config, B=1)
     m_out = torch.zeros(1, 64, 64, 8, dtype=torch.bool)
     m_out[(0, *ijk)] = True
-    before = tiny_s(images, P2, Tr, l2f, m_out)
-    after = tiny_s(255 - images, P2, Tr, l2f, m_out)
+    before = tiny_s(images, cam(P2, Tr, l2f), m_out)
+    after = tiny_s(255 - images, cam(P2, Tr, l2f), m_out)
     assert torch.allclose(before, after) != seen
 
 
@@ -203,14 +209,14 @@ def test_predict_with_attention_samples_on_the_ring_around_the_projected_centre(
     images, P2, Tr, l2f = inputs(tiny_s.config, B=1)
     m_out = torch.zeros(1, 64, 64, 8, dtype=torch.bool)
     m_out[0, 20, 32, 2] = m_out[0, 0, 0, 2] = True  # ahead of the camera; beside the car, unseen
-    labels, out = tiny_s.predict_with_attention(images, P2, Tr, l2f, m_out)
-    assert torch.equal(labels, tiny_s.predict(images, P2, Tr, l2f, m_out))  # the same forward pass
+    labels, out = tiny_s.predict_with_attention(images, cam(P2, Tr, l2f), m_out)
+    assert torch.equal(labels, tiny_s.predict(images, cam(P2, Tr, l2f), m_out))  # the same forward pass
     c = tiny_s.config
     assert out["pixels"].shape == (1, 1, 2, c.heads, 1, c.points, 2) and out["hit"].tolist() == [[[False, True]]]
     centre = out["centres"][0, 1].double()  # index order: (0, 0, 2) first, then (20, 32, 2)
     assert torch.allclose(centre, torch.tensor([16.4, 0.4, 0.0], dtype=torch.float64), atol=1e-5)
-    cam = P2[0].double() @ Tr[0].double() @ torch.cat([centre, torch.ones(1, dtype=torch.float64)])
-    reference = cam[:2] / cam[2]  # (u, v) pixels
+    pixel = P2[0].double() @ Tr[0].double() @ torch.cat([centre, torch.ones(1, dtype=torch.float64)])
+    reference = pixel[:2] / pixel[2]  # (u, v) pixels
     H, W = IMAGE_HW
     Hf, Wf = -(-H // 16), -(-W // 16)  # the stride-16 feature map
     for h in range(c.heads):
@@ -225,14 +231,14 @@ def test_dense_proposals(tiny_s):
     images, P2, Tr, l2f = inputs(tiny_s.config, B=1)
     dense = queries.propose(torch.zeros(1, 64, 64, 8), "dense")
     assert dense.count.item() == 64 * 64 * 8
-    logits = tiny_s(images, P2, Tr, l2f, dense)
+    logits = tiny_s(images, cam(P2, Tr, l2f), dense)
     assert logits.shape == (1, 20, 128, 128, 16) and torch.isfinite(logits).all()
 
 
 def test_eval_mode_is_deterministic(tiny_s):
     images, P2, Tr, l2f = inputs(tiny_s.config, B=1)
     m_out = random_m_out(1, [0.02])
-    torch.testing.assert_close(tiny_s(images, P2, Tr, l2f, m_out), tiny_s(images, P2, Tr, l2f, m_out), atol=0, rtol=0)
+    torch.testing.assert_close(tiny_s(images, cam(P2, Tr, l2f), m_out), tiny_s(images, cam(P2, Tr, l2f), m_out), atol=0, rtol=0)
 
 
 @pytest.mark.parametrize(
@@ -241,15 +247,15 @@ def test_eval_mode_is_deterministic(tiny_s):
         (lambda a: {**a, "images": a["images"].float()}, "uint8"),
         (lambda a: {**a, "images": a["images"][:, :, :, :, :2]}, "uint8"),
         (lambda a: {**a, "P2": a["P2"][:, :, :3]}, "P2"),
-        (lambda a: {**a, "lidar_to_frame": a["lidar_to_frame"].expand(1, 5, 4, 4)}, "lidar_to_frame"),
+        (lambda a: {**a, "lidar_to_frame": a["lidar_to_frame"].expand(1, 5, 4, 4)}, "T=1 frames"),
         (lambda a: {**a, "m_out": a["m_out"].expand(2, -1, -1, -1)}, "samples"),
     ],
 )
 def test_bad_inputs_are_refused(tiny_s, change, message):
     images, P2, Tr, l2f = inputs(tiny_s.config, B=1)
-    args = {"images": images, "P2": P2, "Tr": Tr, "lidar_to_frame": l2f, "m_out": random_m_out(1, [0.02])}
+    args = change({"images": images, "P2": P2, "Tr": Tr, "lidar_to_frame": l2f, "m_out": random_m_out(1, [0.02])})
     with pytest.raises(ValueError, match=message):
-        tiny_s(**change(args))
+        tiny_s(args["images"], cam(args["P2"], args["Tr"], args["lidar_to_frame"]), args["m_out"])
 
 
 # ----------------------------------------------------------------------------------------
@@ -273,10 +279,10 @@ def test_upsample_to_benchmark_by_hand():
 def test_predict_gives_benchmark_labels(tiny_s):
     images, P2, Tr, l2f = inputs(tiny_s.config, B=2)
     m_out = random_m_out(2, [0.01, 0.03])
-    labels = tiny_s.predict(images, P2, Tr, l2f, m_out)
+    labels = tiny_s.predict(images, cam(P2, Tr, l2f), m_out)
     assert labels.shape == (2, 256, 256, 32) and labels.dtype == torch.int64
     assert 0 <= labels.min() and labels.max() <= 19
-    torch.testing.assert_close(labels[:, ::2, ::2, ::2], tiny_s(images, P2, Tr, l2f, m_out).argmax(1))
+    torch.testing.assert_close(labels[:, ::2, ::2, ::2], tiny_s(images, cam(P2, Tr, l2f), m_out).argmax(1))
 
 
 # ----------------------------------------------------------------------------------------
@@ -289,7 +295,7 @@ def test_gradients_reach_proposed_queries_mask_token_and_backbone():
     images, P2, Tr, l2f = inputs(model.config, B=2)
     m_out = random_m_out(2, [0.01, 0.02])
     target = torch.randint(0, 20, (2, 128, 128, 16))
-    F.cross_entropy(model(images, P2, Tr, l2f, m_out), target).backward()
+    F.cross_entropy(model(images, cam(P2, Tr, l2f), m_out), target).backward()
     proposed = torch.zeros(64 * 64 * 8, dtype=torch.bool)
     p = model.propose(m_out)
     proposed[p.index[p.mask]] = True
@@ -315,7 +321,7 @@ def test_a_few_steps_overfit_one_sample():
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
     losses = []
     for _ in range(4):
-        loss = F.cross_entropy(model(images, P2, Tr, l2f, m_out), target, ignore_index=255)
+        loss = F.cross_entropy(model(images, cam(P2, Tr, l2f), m_out), target, ignore_index=255)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -4,9 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import geometry
+from voxformer_edu.grid import QUERY_GRID, VoxelGrid
 from voxformer_edu.queries import (
-    QUERY_GRID,
     Proposals,
     VoxelQueries,
     gather,
@@ -50,13 +49,14 @@ def test_eq2_by_hand():
 
 
 def test_index_order_matches_the_voxel_centres():
-    # The flattening is the one of geometry.voxel_centers(...).reshape(-1, 3).
+    # The flattening is the one of VoxelGrid.centres().reshape(-1, 3).
     m = torch.rand(1, 8, 6, 4, generator=torch.Generator().manual_seed(0)) < 0.3
     p = propose(m)
     ijk = index_to_voxel(p.index[0], (8, 6, 4))
     assert m[0, ijk[:, 0], ijk[:, 1], ijk[:, 2]].all() and len(ijk) == int(m.sum())
-    centres = geometry.voxel_centers((8, 6, 4), 0.4).reshape(-1, 3)
-    by_ijk = geometry.voxel_centers((8, 6, 4), 0.4)[tuple(ijk.T.numpy())]
+    grid = VoxelGrid((8, 6, 4), 0.4, (0.0, 0.0, 0.0))
+    centres = grid.centres().reshape(-1, 3)
+    by_ijk = grid.centres()[tuple(ijk.T.numpy())]
     np.testing.assert_allclose(centres[p.index[0].numpy()], by_ijk)
 
 
@@ -93,7 +93,7 @@ def test_zero_proposals_give_all_mask_tokens():
 
 
 def test_dense_proposes_every_voxel():
-    p = propose(torch.zeros(2, *QUERY_GRID, dtype=torch.bool), strategy="dense")
+    p = propose(torch.zeros(2, *QUERY_GRID.shape, dtype=torch.bool), strategy="dense")
     n_q = 128 * 128 * 16
     assert p.index.shape == (2, n_q) and p.mask.all() and p.count.tolist() == [n_q, n_q]
     assert torch.equal(p.index[1], torch.arange(n_q))
@@ -109,7 +109,7 @@ def test_random_ratio_gives_the_exact_count(ratio, expected):
 
 
 def test_random_is_seeded_and_differs_per_sample():
-    m = torch.zeros(2, *QUERY_GRID)
+    m = torch.zeros(2, *QUERY_GRID.shape)
     a = propose(m, "random", 0.1, torch.Generator().manual_seed(7))
     b = propose(m, "random", 0.1, torch.Generator().manual_seed(7))
     c = propose(m, "random", 0.1, torch.Generator().manual_seed(8))

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from voxformer_edu import geometry, kitti, synth
+from voxformer_edu.synth.labels import voxel_labels
 
 CFG = synth.SynthConfig.tiny()
 
@@ -167,7 +168,7 @@ def test_thin_objects_occupy_voxels_and_priority_decides():
 
 def test_box_overlap_against_supersampled_reference():
     box = synth.Primitives.single(synth.BOX, (10.03, 1.01, -0.47), (0.9, 0.05, 0.33), 0.6, 51)
-    label = synth._labels(box, np.eye(4))
+    label = voxel_labels(box, np.eye(4))
     # naive reference: 7^3 samples in every voxel near the box, a sample inside -> overlap
     sub = (np.arange(7) + 0.5) / 7 - 0.5
     c, s = math.cos(0.6), math.sin(0.6)

@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import kitti, train
-from voxformer_edu.kitti import sequence_00_calibration as calibration
+from voxformer_edu import checkpoint, evaluation, kitti, pipeline, train
 
 
 @pytest.fixture(scope="module")
@@ -15,7 +14,7 @@ def root(tmp_path_factory):
     rng = np.random.default_rng(0)
     for seq in (0, 1):
         seq_dir = kitti.sequence_dir(root, seq)
-        kitti.write_calib(seq_dir / "calib.txt", calibration())
+        kitti.write_calib(seq_dir / "calib.txt", kitti.sequence_00_calibration())
         kitti.write_poses(seq_dir / "poses.txt", np.tile(np.eye(4), (6, 1, 1)))
         for f in (0, 5):
             depth = np.full((376, 1241), 8.0 + 4 * seq + f, np.float32)
@@ -30,10 +29,15 @@ def root(tmp_path_factory):
 
 
 def config(root, out, **kw):
-    base = dict(stage=1, preset="tiny", dataset=str(root), train_sequences=("00",), val_sequences=("01",),
+    base = dict(model="occupancy", preset="tiny", dataset=str(root), train_sequences=("00",), val_sequences=("01",),
                 steps=6, batch_size=2, warmup_steps=2, checkpoint_every=2, val_every=3, out=str(out), seed=3)
     base.update(kw)
     return train.TrainConfig(**base)
+
+
+def fresh_occupancy_net():
+    torch.manual_seed(0)
+    return checkpoint.build_model("occupancy", checkpoint.model_config("occupancy", "tiny"))
 
 
 def test_lr_schedule():
@@ -88,15 +92,14 @@ def test_training_lowers_the_loss(root, tmp_path):
 
 
 def test_evaluate_stage1_scores_m_in_and_m_out(root):
-    frames = train.Stage1Frames(root, ["01"], progress=False)
+    frames = pipeline.Stage1Frames(root, ["01"], progress=False)
     assert len(frames) == 2 and frames[0]["m_in"].shape == (256, 256, 32) and frames[0]["m_in"].any()
-    torch.manual_seed(0)
-    scores = train.evaluate_stage1(train.build_model(config(root, "unused")), frames)
+    scores = evaluation.evaluate_stage1(fresh_occupancy_net(), frames)
     assert set(scores) == {"m_out", "m_in"} and set(scores["m_in"]) == {12.8, 25.6, 51.2}
     assert 0 < scores["m_in"][51.2]["precision"] <= 1
     # with the full targets, M_in is also scored on the benchmark grid: by hand here
-    full = train.Stage1Frames(root, ["01"], progress=False, full_target=True)
-    scores = train.evaluate_stage1(train.build_model(config(root, "unused")), full)
+    full = pipeline.Stage1Frames(root, ["01"], progress=False, full_target=True)
+    scores = evaluation.evaluate_stage1(fresh_occupancy_net(), full)
     tp = fp = fn = 0
     for item in full:
         evaluated = item["target"] != kitti.IGNORE
@@ -110,21 +113,21 @@ def test_evaluate_stage1_scores_m_in_and_m_out(root):
 def test_bad_checkpoint_is_named(tmp_path):
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="checkpoint.pt: not a readable"):
-        train.load_checkpoint(tmp_path / "checkpoint.pt")
+        checkpoint.load_checkpoint(tmp_path / "checkpoint.pt")
     with pytest.raises(FileNotFoundError, match="checkpoint not found"):
-        train.load_checkpoint(tmp_path / "none.pt")
+        checkpoint.load_checkpoint(tmp_path / "none.pt")
 
 
 def test_semantic_stage1_trains_with_stage2_loss_and_validates_per_class(root, tmp_path):
     """LMSCNet*: Θ_occ with 20 logits, stage 2's loss, validation on the benchmark grid."""
-    cfg = config(root, tmp_path, semantic=True, steps=20, lr=3e-3, warmup_steps=1, val_every=20, checkpoint_every=100)
+    cfg = config(root, tmp_path, model="lmscnet", steps=20, lr=3e-3, warmup_steps=1, val_every=20, checkpoint_every=100)
     state = train.train(cfg, progress=False)
     losses = [h["loss"] for h in state["history"] if "loss" in h]
     assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])
     assert {"ce_ssc", "sem_scal", "geo_scal"} <= set(state["history"][0])
     assert state["model"]["head.classify.weight"].shape[0] == 20 and state["class_weights"].shape == (20,)
     (val,) = [h["val"] for h in state["history"] if "val" in h]
-    net = train.load_model(tmp_path / "model.pt", 1)
-    frames = train.Stage1Frames(root, ["01"], progress=False, full_target=True)
-    direct = train.evaluate_ssc(net, frames)
+    net = pipeline.load_model(tmp_path / "model.pt", kind="lmscnet")
+    frames = pipeline.Stage1Frames(root, ["01"], progress=False, full_target=True)
+    direct = evaluation.evaluate_ssc(net, frames)
     assert val["51.2"]["miou"] == pytest.approx(direct[51.2]["miou"]) and direct[51.2]["iou"] > 0

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import cli, kitti, losses, train
-from voxformer_edu.data import OFFSETS_T, SemanticKittiSSC
-from voxformer_edu.model import VoxFormer, VoxFormerConfig
+from voxformer_edu import checkpoint, cli, evaluation, kitti, losses, pipeline, train
+from voxformer_edu.data import SemanticKittiSSC
+from voxformer_edu.model import OFFSETS_T, VoxFormer, VoxFormerConfig
 
 SAMPLE = Path(__file__).resolve().parent.parent / "data_samples"
 STAGE1 = Path(__file__).resolve().parent.parent / "checkpoints" / "stage1_tiny" / "model.pt"
@@ -20,12 +20,12 @@ STAGE1 = Path(__file__).resolve().parent.parent / "checkpoints" / "stage1_tiny" 
 def proposals(tmp_path_factory):
     """M_out of the sample's two labelled frames as files, from the committed stage-1 model."""
     root = tmp_path_factory.mktemp("proposals")
-    train.predict_proposals(STAGE1, SAMPLE, ["00"], root, device="cpu", progress=False)
+    pipeline.predict_proposals(STAGE1, SAMPLE, ["00"], root, device="cpu", progress=False)
     return root
 
 
 def config(out, proposals, **kw):
-    base = dict(stage=2, dataset=str(SAMPLE), train_sequences=("00",), val_sequences=("00",),
+    base = dict(model="voxformer-s", dataset=str(SAMPLE), train_sequences=("00",), val_sequences=("00",),
                 proposals_dir=str(proposals), steps=3, batch_size=1, warmup_steps=1, checkpoint_every=1,
                 val_every=100, seed=5, out=str(out))
     base.update(kw)
@@ -42,18 +42,18 @@ def test_proposal_files_are_msb_first_packed_bits(tmp_path):
     m = np.zeros((128, 128, 16), bool)
     m[0, 0, 0] = m[127, 127, 15] = m[0, 0, 9] = True  # voxel k = x*128*16 + y*16 + z: 0, 262143, 9
     path = tmp_path / "sequences" / "00" / "proposals" / "000000.bin"
-    train.write_proposals(path, torch.from_numpy(m))
+    pipeline.write_proposals(path, torch.from_numpy(m))
     raw = path.read_bytes()
     assert len(raw) == 32768 and raw[0] == 0x80 and raw[1] == 0x40 and raw[-1] == 0x01 and sum(raw) == 0x80 + 0x40 + 1
-    assert np.array_equal(train.read_proposals(path), m)
-    assert train.proposals_path(tmp_path, 0, 0) == path
+    assert np.array_equal(pipeline.read_proposals(path), m)
+    assert kitti.frame_path(tmp_path, 0, kitti.PROPOSALS, 0, ".bin") == path
     with pytest.raises(ValueError, match=r"000000.bin\): grid has shape \(256, 256, 32\), expected \(128, 128, 16\)"):
-        train.write_proposals(path, np.zeros((256, 256, 32), bool))
+        pipeline.write_proposals(path, np.zeros((256, 256, 32), bool))
     path.write_bytes(raw[:100])
     with pytest.raises(kitti.KittiFormatError, match="000000.bin: expected 32768 packed bytes .* 128x128x16 grid"):
-        train.read_proposals(path)
+        pipeline.read_proposals(path)
     with pytest.raises(FileNotFoundError, match="000005.bin: proposals file not found"):
-        train.read_proposals(path.with_name("000005.bin"))
+        pipeline.read_proposals(path.with_name("000005.bin"))
 
 
 def test_epoch_sampler_shards_the_global_order():
@@ -89,14 +89,15 @@ def test_stage2_resume_continues_exactly(proposals, full_run, tmp_path):
 def test_stage2_checkpoint_rebuilds_the_model(full_run):
     cfg, full = full_run
     state = torch.load(Path(cfg.out) / "model.pt", weights_only=True)
-    assert state["step"] == 3 and state["config"] == asdict(cfg) and "optimizer" not in state
-    model = train.load_model(Path(cfg.out) / "model.pt")
+    assert state["step"] == 3 and state["train_config"] == asdict(cfg) and "optimizer" not in state
+    assert state["kind"] == "voxformer-s" and state["model_config"] == asdict(VoxFormerConfig.tiny())
+    model = pipeline.load_model(Path(cfg.out) / "model.pt")
     assert isinstance(model, VoxFormer) and model.config == VoxFormerConfig.tiny() and not model.training
     for name, tensor in model.state_dict().items():
         assert torch.equal(tensor, full["model"][name]), name
     # the validation in the history is the model's own score on the sample
-    frames = train.Stage2Frames(SAMPLE, ["00"], proposals_dir=cfg.proposals_dir, progress=False)
-    direct = train.evaluate_ssc(model, frames)
+    frames = pipeline.Stage2Frames(SAMPLE, ["00"], proposals_dir=cfg.proposals_dir, progress=False)
+    direct = evaluation.evaluate_ssc(model, frames)
     val = [h["val"] for h in state["history"] if "val" in h][0]
     assert val["51.2"]["miou"] == pytest.approx(direct[51.2]["miou"]) and val["12.8"]["iou"] == pytest.approx(direct[12.8]["iou"])
 
@@ -108,24 +109,24 @@ def test_class_weights_dataset_and_semantickitti(full_run):
     counts = losses.frequencies_from_targets([frames[i]["target_1_2"] for i in range(len(frames))])
     assert torch.equal(full["class_weights"], losses.class_weights(counts))
     assert int((full["class_weights"] == 0).sum()) == int((counts == 0).sum()) > 0  # classes the sample lacks weigh 0
-    paper = train.TrainConfig.paper(stage=2, proposals_dir="unused")
+    paper = train.TrainConfig.paper(model="voxformer-s", proposals_dir="unused")
     assert paper.class_weights == "semantickitti"
     assert torch.equal(train.stage2_class_weights(paper, frames, "target"),
                        losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES))
 
 
 def test_temporal_from_stage1_on_the_fly(proposals, tmp_path):
-    frames = train.Stage2Frames(SAMPLE, ["00"], OFFSETS_T, stage1=train.load_model(STAGE1), progress=False)
+    frames = pipeline.Stage2Frames(SAMPLE, ["00"], OFFSETS_T, stage1=pipeline.load_model(STAGE1), progress=False)
     item = frames[1]
     assert item["images"].shape == (5, 370, 1220, 3) and item["frames"].tolist() == [5, 5, 5, 5, 2]
     # M_out computed here is the one the proposal files hold
-    assert np.array_equal(item["m_out"], train.read_proposals(train.proposals_path(proposals, "00", 5)))
-    cfg = config(tmp_path, None, proposals_dir=None, stage1_checkpoint=str(STAGE1), temporal=True, steps=1,
+    assert np.array_equal(item["m_out"], pipeline.read_proposals(kitti.frame_path(proposals, "00", kitti.PROPOSALS, 5, ".bin")))
+    cfg = config(tmp_path, None, proposals_dir=None, stage1_checkpoint=str(STAGE1), model="voxformer-t", steps=1,
                  val_sequences=(), class_weights="semantickitti")
     state = train.train(cfg, progress=False, device="cpu")
     assert np.isfinite(state["history"][0]["loss"])
     assert torch.equal(state["class_weights"], losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES))
-    model = train.load_model(tmp_path / "model.pt")
+    model = pipeline.load_model(tmp_path / "model.pt", kind="voxformer-t")
     assert model.config.frame_offsets == OFFSETS_T
 
 
@@ -135,27 +136,29 @@ def test_stage2_loss_is_the_release_sum():
     target = torch.randint(0, 20, (1, 4, 4, 2))
     target[0, 0] = 255
     w = losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES)
-    parts = train.stage2_loss(logits, target, w)
+    parts = losses.ssc_loss(logits, target, w)
     expected = losses.ce_ssc_loss(logits, target, w) + losses.sem_scal_loss(logits, target) + losses.geo_scal_loss(logits, target)
     assert torch.allclose(parts["loss"], expected)
 
 
 @pytest.mark.parametrize("kw, message", [
-    (dict(stage=2), "exactly one source of M_out"),
-    (dict(stage=2, proposals_dir="p", stage1_checkpoint="s"), "exactly one source of M_out"),
-    (dict(stage=2, proposals_dir="p", class_weights="uniform"), "class_weights must be one of"),
-    (dict(stage=2, proposals_dir="p", pretrained="r50.pth"), "only the paper preset"),
-    (dict(stage=1, temporal=True), r"\['temporal'\] apply to stage 2 only"),
-    (dict(stage=2, proposals_dir="p", semantic=True), "semantic applies to stage 1 only"),
-    (dict(stage=1, semantic=True, pos_weight=2.0), "pos_weight: the occupancy BCE's weight"),
-    (dict(stage=3), "stage must be 1 or 2"),
+    (dict(model="voxformer-s"), "exactly one source of M_out"),
+    (dict(model="voxformer-t", proposals_dir="p", stage1_checkpoint="s"), "exactly one source of M_out"),
+    (dict(model="voxformer-s", proposals_dir="p", class_weights="uniform"), "class_weights must be one of"),
+    (dict(model="voxformer-s", proposals_dir="p", pretrained="r50.pth"), "only the paper preset"),
+    (dict(model="occupancy", proposals_dir="p"), r"\['proposals_dir'\] apply to VoxFormer only"),
+    (dict(model="occupancy", pretrained="r50.pth"), "pretrained weights are for VoxFormer"),
+    (dict(model="lmscnet", pos_weight=2.0), "pos_weight: the occupancy BCE's weight"),
+    (dict(model="voxformer-s", proposals_dir="p", pos_weight=2.0), "pos_weight applies to the occupancy network"),
+    (dict(model="occupancy", preset="huge"), "OccupancyConfig has no preset 'huge'"),
+    (dict(model="stage3"), "model must be one of"),
 ])
 def test_config_errors_name_the_field(kw, message):
     with pytest.raises(ValueError, match=message):
-        train.check_config(train.TrainConfig(preset="tiny", **kw))
+        train.check_config(train.TrainConfig(**{"preset": "tiny", **kw}))
 
 
 def test_cli_train_errors_are_messages(capsys):
-    code = cli.main(["train", "--stage", "2", "--dataset", str(SAMPLE), "--train-sequences", "00"])
+    code = cli.main(["train", "--model", "voxformer-s", "--dataset", str(SAMPLE), "--train-sequences", "00"])
     err = capsys.readouterr().err
     assert code == 2 and "exactly one source of M_out" in err and "Traceback" not in err

@@ -37,50 +37,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from voxformer_edu import geometry
 from voxformer_edu.attention_core import deformable_attention_core, deformable_attention_core_3d
+from voxformer_edu.geometry import Camera
+from voxformer_edu.grid import VoxelGrid
+
+__all__ = [
+    "deformable_attention_core", "deformable_attention_core_3d", "DeformableCrossAttention",
+    "DeformableSelfAttention3D", "FeedForward", "CrossAttentionLayer", "SelfAttentionLayer",
+]
 
 # ----------------------------------------------------------------------------------------
 # Eq. 4: deformable cross-attention over the hit views
-
-
-def project_reference_points(
-    points: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor, image_hw: tuple[int, int]
-) -> tuple[Tensor, Tensor]:
-    """P(p, t) of Eq. 4: each voxel centre projected into every frame, and whether it hits.
-
-    Projection uses the full P2 (its 4th column, camera 2's offset from camera 0,
-    included); see `geometry.project_to_image`.
-
-    Args:
-        points: Tensor of shape (B, Np, 3) giving 3D points (voxel centres) in the
-            current frame's LiDAR coordinates, metres.
-        P2: Tensor of shape (B, 3, 4) giving camera 2's projection matrix (pixels).
-        Tr: Tensor of shape (B, 4, 4) giving the LiDAR -> camera-0 transform.
-        lidar_to_frame: Tensor of shape (B, T, 4, 4) giving, per frame t, the transform
-            from the current LiDAR frame to frame t's LiDAR frame (identity for the
-            current frame itself).
-        image_hw: (H, W) of the images in pixels.
-
-    Returns:
-        reference: Tensor of shape (B, T, Np, 2) giving the reference points as
-            normalised image coordinates (x, y) (see `geometry.normalize_pixels`); in
-            [0, 1] where `hit`, meaningless elsewhere.
-        hit: bool Tensor of shape (B, T, Np): depth > 0 and inside the image.
-    """
-    B, Np, _ = points.shape
-    T = lidar_to_frame.shape[1]
-    if points.shape[-1] != 3 or P2.shape != (B, 3, 4) or Tr.shape != (B, 4, 4) or lidar_to_frame.shape != (B, T, 4, 4):
-        raise ValueError(
-            f"expected points (B, Np, 3), P2 (B, 3, 4), Tr (B, 4, 4), lidar_to_frame (B, T, 4, 4); got "
-            f"{tuple(points.shape)}, {tuple(P2.shape)}, {tuple(Tr.shape)}, {tuple(lidar_to_frame.shape)}"
-        )
-    lidar_to_frame = lidar_to_frame.to(points.dtype)
-    in_frame = points[:, None] @ lidar_to_frame[..., :3, :3].transpose(-1, -2) + lidar_to_frame[..., None, :3, 3]  # (B, T, Np, 3)
-    uv, depth = geometry.project_to_image(in_frame, P2[:, None], Tr[:, None])  # (B, T, Np, 2), (B, T, Np)
-    hit = geometry.image_hits(uv, depth, image_hw)  # (B, T, Np)
-    reference = geometry.normalize_pixels(uv, image_hw)  # (B, T, Np, 2)
-    return reference, hit
 
 
 def _ring_offsets(heads: int, levels: int, points: int) -> Tensor:
@@ -133,10 +100,7 @@ class DeformableCrossAttention(nn.Module):
         query_pos: Tensor | None,
         reference_points: Tensor,
         features: Sequence[Tensor],
-        P2: Tensor,
-        Tr: Tensor,
-        lidar_to_frame: Tensor,
-        image_hw: tuple[int, int],
+        camera: Camera,
         mask: Tensor | None = None,
     ) -> Tensor:
         """Attend from the proposals to the images of all frames.
@@ -150,10 +114,10 @@ class DeformableCrossAttention(nn.Module):
             reference_points: Tensor of shape (B, Np, 3) giving each proposal's voxel centre
                 in the current LiDAR frame, metres.
             features: sequence of L Tensors of shape (B, T, d, H_l, W_l) giving the image
-                features of the T frames (the order of `lidar_to_frame`), one per level;
-                each map is taken to cover the whole H × W image.
-            P2, Tr, lidar_to_frame, image_hw: camera and frame transforms, as in
-                `project_reference_points`.
+                features of the T frames (the order of `camera.lidar_to_frame`), one per
+                level; each map is taken to cover the whole H × W image.
+            camera: `geometry.Camera` of the T frames (projection, frame transforms,
+                image size), on the query's device.
             mask: bool Tensor of shape (B, Np), True for real proposals and False for
                 padding; None means all are real.
 
@@ -164,7 +128,7 @@ class DeformableCrossAttention(nn.Module):
             included: the caller adds it, so an unseen proposal keeps its query.
         """
         B, Np, d = query.shape
-        T = lidar_to_frame.shape[1]
+        T = camera.n_frames
         M, L, P = self.heads, self.levels, self.points
         if len(features) != L:
             raise ValueError(f"expected {L} feature levels, got {len(features)}")
@@ -174,8 +138,8 @@ class DeformableCrossAttention(nn.Module):
         shapes = torch.tensor([tuple(f.shape[-2:]) for f in features], device=query.device)  # (L, 2) as (H, W)
 
         # 1-3. Reference points, sampling locations and attention weights in every frame.
-        locations, weights, hit = self.sampling(query, query_pos, reference_points, shapes, P2, Tr, lidar_to_frame,
-                                                image_hw, mask)  # (B, T, Np, M, L, P, 2), (B, T, Np, M, L, P), (B, T, Np)
+        locations, weights, hit = self.sampling(query, query_pos, reference_points, shapes, camera,
+                                                mask)  # (B, T, Np, M, L, P, 2), (B, T, Np, M, L, P), (B, T, Np)
 
         # 4. Values of every frame, then Eq. 3 in all frames at once.
         value = torch.cat([f.flatten(3) for f in features], dim=3)  # (B, T, d, S)
@@ -203,10 +167,7 @@ class DeformableCrossAttention(nn.Module):
         query_pos: Tensor | None,
         reference_points: Tensor,
         spatial_shapes: Tensor,
-        P2: Tensor,
-        Tr: Tensor,
-        lidar_to_frame: Tensor,
-        image_hw: tuple[int, int],
+        camera: Camera,
         mask: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Where each proposal samples the images, and with which weights (steps 1-3 of
@@ -222,7 +183,7 @@ class DeformableCrossAttention(nn.Module):
             hit: bool Tensor of shape (B, T, Np): the views that count (padding hits none).
         """
         B, Np, d = query.shape
-        T = lidar_to_frame.shape[1]
+        T = camera.n_frames
         M, L, P = self.heads, self.levels, self.points
         if d != self.d or tuple(spatial_shapes.shape) != (L, 2):
             raise ValueError(
@@ -233,7 +194,7 @@ class DeformableCrossAttention(nn.Module):
             raise ValueError(f"mask must be (B, Np) = ({B}, {Np}), got {tuple(mask.shape)}")
 
         # 1. Reference points P(p, t) in every frame; a view counts if the point hits it.
-        reference, hit = project_reference_points(reference_points, P2, Tr, lidar_to_frame, image_hw)  # (B, T, Np, 2), (B, T, Np)
+        reference, hit = camera.project(reference_points)  # (B, T, Np, 2), (B, T, Np)
         if mask is not None:
             hit = hit & mask[:, None, :]  # padding hits nothing
         reference = torch.where(hit[..., None], reference.to(query.dtype), 0.5)  # park the misses mid-image; step 5 drops them
@@ -327,7 +288,7 @@ class DeformableSelfAttention3D(nn.Module):
 
         # 1. Reference points: every voxel's own centre, normalised, in x's x-major order.
         size = torch.tensor([X, Y, Z], dtype=x.dtype, device=x.device)  # (3,)
-        centres = geometry.voxel_centers(grid_shape, voxel_size=1.0, origin=(0.0, 0.0, 0.0))  # (X, Y, Z, 3), i + 0.5
+        centres = VoxelGrid(grid_shape, 1.0, (0.0, 0.0, 0.0)).centres()  # (X, Y, Z, 3), i + 0.5
         reference = torch.as_tensor(centres, dtype=x.dtype, device=x.device).view(N, 3) / size  # (N, 3)
 
         # 2. 3D offsets from the query, in voxels, normalised by the grid size.
@@ -393,10 +354,7 @@ class CrossAttentionLayer(nn.Module):
         query_pos: Tensor | None,
         reference_points: Tensor,
         features: Sequence[Tensor],
-        P2: Tensor,
-        Tr: Tensor,
-        lidar_to_frame: Tensor,
-        image_hw: tuple[int, int],
+        camera: Camera,
         mask: Tensor | None = None,
     ) -> Tensor:
         """Arguments as in `DeformableCrossAttention.forward`.
@@ -405,7 +363,7 @@ class CrossAttentionLayer(nn.Module):
             Tensor of shape (B, Np, d) giving the refined proposals; padded rows are 0.
         """
         # 1. Cross-attention to the hit views, residual, norm.
-        update = self.attn(query, query_pos, reference_points, features, P2, Tr, lidar_to_frame, image_hw, mask)
+        update = self.attn(query, query_pos, reference_points, features, camera, mask)
         x = self.norm1(query + self.dropout(update))
         # 2. Feed-forward, residual, norm.
         x = self.norm2(x + self.ffn(x))

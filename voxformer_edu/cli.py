@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from voxformer_edu.checkpoint import MODELS
 from voxformer_edu.train import CLASS_WEIGHTS, TrainConfig
 
 
@@ -36,14 +37,14 @@ def _train(args) -> int:
 
     # The preset's config, then every option given on the command line.
     given = {
-        "stage": args.stage, "dataset": args.dataset, "train_sequences": tuple(args.train_sequences),
+        "model": args.model, "dataset": args.dataset, "train_sequences": tuple(args.train_sequences),
         "val_sequences": None if args.val_sequences is None else tuple(args.val_sequences),
         "depth_dir": args.depth_dir, "steps": args.steps,
         "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay, "grad_clip": args.grad_clip,
         "warmup_steps": args.warmup_steps, "pos_weight": args.pos_weight, "seed": args.seed,
         "checkpoint_every": args.checkpoint_every, "val_every": args.val_every, "out": args.out,
-        "temporal": args.temporal, "stage1_checkpoint": args.stage1_checkpoint, "proposals_dir": args.proposals,
-        "class_weights": args.class_weights, "pretrained": args.pretrained, "semantic": args.semantic,
+        "stage1_checkpoint": args.stage1_checkpoint, "proposals_dir": args.proposals,
+        "class_weights": args.class_weights, "pretrained": args.pretrained,
     }
     preset = train.TrainConfig.tiny if args.preset == "tiny" else train.TrainConfig.paper
     cfg = preset(**{k: v for k, v in given.items() if v is not None})
@@ -54,19 +55,19 @@ def _train(args) -> int:
 
 
 def _predict(args) -> int:
-    from voxformer_edu import train
+    from voxformer_edu import checkpoint, pipeline
 
-    if args.stage == 1:
+    kind = checkpoint.load_checkpoint(args.checkpoint)["kind"]
+    if kind == "occupancy":
         if args.stage1_checkpoint or args.proposals:
-            raise ValueError("--stage 1 runs the stage-1 --checkpoint itself; --stage1-checkpoint and --proposals are for --stage 2")
-        written = train.predict_proposals(args.checkpoint, args.dataset, args.sequences, args.out,
-                                          depth_dir=args.depth_dir, device=args.device)
+            raise ValueError(f"{args.checkpoint}: an occupancy network writes the proposals itself; "
+                             "--stage1-checkpoint and --proposals are for VoxFormer")
+        written = pipeline.predict_proposals(args.checkpoint, args.dataset, args.sequences, args.out,
+                                             depth_dir=args.depth_dir, device=args.device)
     else:
-        if args.stage1_checkpoint and args.proposals:
-            raise ValueError("pass --stage1-checkpoint or --proposals, not both")
-        written = train.predict_labels(args.checkpoint, args.dataset, args.sequences, args.out,
-                                       stage1_checkpoint=args.stage1_checkpoint, proposals_dir=args.proposals,
-                                       depth_dir=args.depth_dir, device=args.device)
+        written = pipeline.predict_labels(args.checkpoint, args.dataset, args.sequences, args.out,
+                                          stage1_checkpoint=args.stage1_checkpoint, proposals_dir=args.proposals,
+                                          depth_dir=args.depth_dir, device=args.device)
     folders = sorted({str(p.parent) for p in written})
     print(f"wrote {len(written)} file(s) in {', '.join(folders) or 'no folder'}")
     return 0
@@ -104,12 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render only the labelled frames (enough for stage 1 and VoxFormer-S, not for -T)")
     p.set_defaults(func=_synth)
 
-    p = sub.add_parser("train", help="train a stage on a SemanticKITTI-layout dataset (torchrun: several processes)",
-                       description="Train stage 1 or 2. Options left out take the preset's value (TrainConfig.tiny or "
-                       "TrainConfig.paper). Under torchrun every process runs this with DistributedDataParallel.")
+    p = sub.add_parser("train", help="train a model on a SemanticKITTI-layout dataset (torchrun: several processes)",
+                       description="Train one of the models. Options left out take the preset's value (TrainConfig.tiny "
+                       "or TrainConfig.paper). Under torchrun every process runs this with DistributedDataParallel.")
     d = TrainConfig()
-    p.add_argument("--stage", type=int, default=None, choices=[1, 2], help="1: the occupancy network (default); 2: VoxFormer")
-    p.add_argument("--preset", default=d.preset, choices=["tiny", "paper"], help="model size")
+    p.add_argument("--model", default=None, choices=list(MODELS),
+                   help="; ".join(f"{m.kind}: {m.description}" for m in MODELS.values()) + f" ({d.model})")
+    p.add_argument("--preset", default=d.preset, help="model size: tiny or paper (a preset of the model's config)")
     p.add_argument("--dataset", required=True, help="dataset root (ROOT/sequences/XX/...)")
     p.add_argument("--train-sequences", nargs="+", required=True, help="sequence ids to train on")
     p.add_argument("--val-sequences", nargs="*", default=None, help="sequence ids to validate on")
@@ -120,36 +122,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=float, default=None, help=f"AdamW weight decay ({d.weight_decay})")
     p.add_argument("--grad-clip", type=float, default=None, help=f"max gradient norm ({d.grad_clip})")
     p.add_argument("--warmup-steps", type=int, default=None, help=f"linear warm-up steps ({d.warmup_steps})")
-    p.add_argument("--pos-weight", type=float, default=None, help="stage 1: BCE weight of occupied voxels (1)")
+    p.add_argument("--pos-weight", type=float, default=None, help="occupancy: BCE weight of occupied voxels (1)")
     p.add_argument("--seed", type=int, default=None, help=f"seed ({d.seed})")
     p.add_argument("--checkpoint-every", type=int, default=None, help=f"steps between checkpoints ({d.checkpoint_every})")
     p.add_argument("--val-every", type=int, default=None, help=f"steps between validations ({d.val_every})")
     p.add_argument("--out", default=None, help=f"folder for checkpoint.pt (resumable) and model.pt ({d.out})")
-    p.add_argument("--semantic", action="store_true", default=None,
-                   help="stage 1: a 20-class head trained with stage 2's loss, the LMSCNet* baseline")
-    p.add_argument("--temporal", action="store_true", default=None, help="stage 2: VoxFormer-T (5 images) instead of -S")
-    p.add_argument("--stage1-checkpoint", default=None, help="stage 2: stage-1 model.pt giving M_out from the depth maps")
-    p.add_argument("--proposals", default=None, help="stage 2: root of sequences/XX/proposals/ (from predict --stage 1)")
+    p.add_argument("--stage1-checkpoint", default=None,
+                   help="VoxFormer: occupancy model.pt giving M_out from the depth maps")
+    p.add_argument("--proposals", default=None,
+                   help="VoxFormer: root of sequences/XX/proposals/ (from predict with an occupancy checkpoint)")
     p.add_argument("--class-weights", default=None, choices=list(CLASS_WEIGHTS),
-                   help="stage 2 and --semantic: Eq. 6's weights from SemanticKITTI's table or the training targets "
+                   help="semantic models: Eq. 6's weights from SemanticKITTI's table or the training targets "
                    "(tiny: dataset, paper: semantickitti)")
-    p.add_argument("--pretrained", default=None, help="stage 2, paper: local torchvision ResNet-50 weights (.pth)")
+    p.add_argument("--pretrained", default=None, help="VoxFormer, paper: local torchvision ResNet-50 weights (.pth)")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: CUDA when available; torchrun: LOCAL_RANK)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader processes reading the images")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.set_defaults(func=_train)
 
-    p = sub.add_parser("predict", help="export stage 1's proposals or stage 2's benchmark predictions")
-    p.add_argument("--stage", type=int, required=True, choices=[1, 2],
-                   help="1: M_out to OUT/sequences/XX/proposals/NNNNNN.bin (packed bits, 128x128x16); "
-                   "2: raw-id labels to OUT/sequences/XX/predictions/NNNNNN.label (from VoxFormer, or from "
-                   "a --semantic stage-1 checkpoint)")
-    p.add_argument("--checkpoint", required=True, help="model.pt of that stage")
+    p = sub.add_parser("predict", help="export stage 1's proposals or the benchmark predictions of a semantic model",
+                       description="What is written follows from the checkpoint's model: an occupancy network writes "
+                       "M_out to OUT/sequences/XX/proposals/NNNNNN.bin (packed bits, 128x128x16); VoxFormer or "
+                       "LMSCNet* write raw-id labels to OUT/sequences/XX/predictions/NNNNNN.label.")
+    p.add_argument("--checkpoint", required=True, help="model.pt of the model to run")
     p.add_argument("--dataset", required=True, help="dataset root (ROOT/sequences/XX/...)")
     p.add_argument("--sequences", nargs="+", required=True, help="sequence ids")
     p.add_argument("--out", required=True, help="root to write sequences/XX/... under")
-    p.add_argument("--stage1-checkpoint", default=None, help="stage 2: stage-1 model.pt giving M_out from the depth maps")
-    p.add_argument("--proposals", default=None, help="stage 2: root of sequences/XX/proposals/ (from --stage 1)")
+    p.add_argument("--stage1-checkpoint", default=None,
+                   help="VoxFormer: occupancy model.pt giving M_out (default: the one it was trained with)")
+    p.add_argument("--proposals", default=None, help="VoxFormer: root of sequences/XX/proposals/ instead")
     p.add_argument("--depth-dir", default="depth", help="folder of depth .npy maps in each sequence")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: CUDA when available)")
     p.set_defaults(func=_predict)

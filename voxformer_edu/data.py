@@ -15,8 +15,7 @@ from torch.utils.data import Dataset
 
 from voxformer_edu import geometry, kitti
 
-OFFSETS_S = (0,)  # VoxFormer-S: the current frame only
-OFFSETS_T = (0, -12, -9, -6, -3)  # VoxFormer-T: current first, then 4 earlier frames
+__all__ = ["SemanticKittiSSC"]
 
 
 class SemanticKittiSSC(Dataset):
@@ -52,7 +51,7 @@ class SemanticKittiSSC(Dataset):
         self,
         root: str | os.PathLike,
         sequences,
-        frame_offsets=OFFSETS_S,
+        frame_offsets=(0,),
         depth_dir: str | None = "depth",
         images: bool = True,
         right: bool = False,
@@ -78,7 +77,7 @@ class SemanticKittiSSC(Dataset):
             if targets:
                 frames = kitti.labelled_frames(self.root, name)
             else:
-                n_images = len(list((seq_dir / "image_2").glob("*.png")))
+                n_images = len(list((seq_dir / kitti.IMAGES_LEFT).glob("*.png")))
                 frames = list(range(0, n_images, kitti.LABELLED_EVERY))
             for f in frames:
                 if f >= len(self.poses[name]):
@@ -90,9 +89,7 @@ class SemanticKittiSSC(Dataset):
 
     def __getitem__(self, index: int) -> dict:
         seq, frame = self.items[index]
-        seq_dir = kitti.sequence_dir(self.root, seq)
         calib, poses = self.calib[seq], self.poses[seq]
-        stem = kitti.frame_name(frame)
         # frames before the start of the sequence fall back to the current one
         frames = np.array([frame + o if frame + o >= 0 else frame for o in self.frame_offsets], dtype=np.int64)
         item = {
@@ -104,17 +101,16 @@ class SemanticKittiSSC(Dataset):
             "Tr": calib["Tr"],
         }
         if self.images:
-            item["images"] = np.stack([kitti.read_image(seq_dir / "image_2" / f"{kitti.frame_name(f)}.png") for f in frames])
+            item["images"] = np.stack([kitti.read_image(kitti.frame_path(self.root, seq, kitti.IMAGES_LEFT, f, ".png"))
+                                       for f in frames])
         if self.right:
-            item["image_right"] = kitti.read_image(seq_dir / "image_3" / f"{stem}.png")
+            item["image_right"] = kitti.read_image(kitti.frame_path(self.root, seq, kitti.IMAGES_RIGHT, frame, ".png"))
         if self.depth_dir is not None:
-            item["depth"] = kitti.read_depth(seq_dir / self.depth_dir / f"{stem}.npy")
+            item["depth"] = kitti.read_depth(kitti.frame_path(self.root, seq, self.depth_dir, frame, ".npy"))
         if self.targets:
-            vox = seq_dir / "voxels"
-            label_path = vox / f"{stem}.label"
-            target = kitti.completion_target(
-                kitti.read_label(label_path), kitti.read_bin(vox / f"{stem}.invalid"), str(label_path)
-            )
+            label_path = kitti.frame_path(self.root, seq, kitti.VOXELS, frame, ".label")
+            invalid = kitti.read_bin(kitti.frame_path(self.root, seq, kitti.VOXELS, frame, ".invalid"))
+            target = kitti.completion_target(kitti.read_label(label_path), invalid, str(label_path))
             item["target"] = target
             item["target_1_2"] = kitti.downsample_target(target)
         return item

@@ -24,9 +24,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from voxformer_edu import depth, geometry, kitti, metrics, record, train, viz  # noqa: E402
+from voxformer_edu import depth, geometry, kitti, metrics, pipeline, record, viz, voxels  # noqa: E402
 from voxformer_edu.data import SemanticKittiSSC  # noqa: E402
-from voxformer_edu.occupancy import predict_occupancy  # noqa: E402
+from voxformer_edu.geometry import Camera  # noqa: E402
 
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 STAGE1_CHECKPOINT = CHECKPOINTS / "stage1_tiny" / "model.pt"
@@ -67,10 +67,8 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stag
     """
     t0 = time.perf_counter()
     stage1_checkpoint, stage2_checkpoint = stage1_checkpoint or STAGE1_CHECKPOINT, stage2_checkpoint or STAGE2_CHECKPOINT
-    occupancy_net = train.load_model(stage1_checkpoint, 1)
-    voxformer = train.load_model(stage2_checkpoint, 2)
-    if voxformer.config.n_frames != 1:
-        raise ValueError(f"{stage2_checkpoint}: the demo runs VoxFormer-S (one image), not -T")
+    occupancy_net = pipeline.load_model(stage1_checkpoint, kind="occupancy")
+    voxformer = pipeline.load_model(stage2_checkpoint, kind="voxformer-s")
     sample_root, out_dir = Path(sample_root), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = SemanticKittiSSC(sample_root, [sequence], depth_dir=None, images=False)  # images read below, whole
@@ -87,24 +85,22 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stag
             frame, target = item["frame"], item["target"]
             P2, Tr = item["P2"], item["Tr"]
             # 1. stereo depth (cam2 | cam3, full images, then the paper's crop)
-            stem = kitti.frame_name(frame)
-            left = kitti.read_image(seq_dir / "image_2" / f"{stem}.png", crop=False)
-            right = kitti.read_image(seq_dir / "image_3" / f"{stem}.png", crop=False)
+            left = kitti.read_image(kitti.frame_path(sample_root, sequence, kitti.IMAGES_LEFT, frame, ".png"), crop=False)
+            right = kitti.read_image(kitti.frame_path(sample_root, sequence, kitti.IMAGES_RIGHT, frame, ".png"), crop=False)
             image = np.ascontiguousarray(left[:H, :W])
             stereo = depth.stereo_depth(left, right, P2, P3)[:H, :W]
             # 2. Eq. 1: the pseudo point cloud in the LiDAR frame -> 3. M_in
             points = geometry.depth_to_lidar(stereo, P2, Tr)
             m_in = geometry.voxelize(points)
             # 4. depth correction: M_out = Θ_occ(M_in) on the 1:2 grid
-            with torch.no_grad():
-                m_out = predict_occupancy(occupancy_net(torch.from_numpy(m_in)[None]))  # (1, 128, 128, 16)
+            m_out = pipeline.occupancy_of(occupancy_net, m_in)  # (128, 128, 16)
             # 5. proposals on VoxFormer's query grid (Eq. 2) -> 6. stage 2: cross-attention,
             # mask tokens, self-attention, a class per voxel
-            inputs = (torch.from_numpy(image)[None, None], torch.from_numpy(P2)[None], torch.from_numpy(Tr)[None],
-                      torch.eye(4, dtype=torch.float64)[None, None])  # images (1, 1, H, W, 3), P2, Tr, lidar_to_frame
-            prediction, samples = voxformer.predict_with_attention(*inputs, m_out)
+            camera = Camera.from_calib(dataset.calib[seq_dir.name], (H, W))
+            prediction, samples = voxformer.predict_with_attention(torch.from_numpy(image)[None, None], camera,
+                                                                   m_out[None])
             prediction = prediction[0].numpy().astype(np.uint8)  # (256, 256, 32)
-            m_out = m_out[0].numpy()
+            m_out = m_out.numpy()
             scores["m_in"].add_batch(m_in.astype(np.uint8), target)  # class 1 = "occupied": completion only
             scores["m_out"].add_batch(m_out.astype(np.uint8), item["target_1_2"])
             scores["prediction"].add_batch(prediction, target)
@@ -123,7 +119,7 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stag
             rec.log_voxels("world/prediction", prediction)
             rec.log_voxels("world/ground_truth", target)
             for name, grid in metrics.voxel_errors(prediction, target).items():
-                rec.log_voxels(f"world/errors/{name}", grid, color=viz.ERROR_COLORS[name])
+                rec.log_voxels(f"world/errors/{name}", grid, color=voxels.ERROR_COLORS[name])
 
             if i == 0:
                 write_figures(out_dir, image, stereo, m_in, m_out, prediction, target, item["target_1_2"], seq_dir,
@@ -172,7 +168,7 @@ def write_figures(out_dir: Path, image, stereo, m_in, m_out, prediction, target,
     viz.show_depth(image, stereo, title="stereo depth (m)")
     plt.savefig(out_dir / "depth.png", dpi=100, bbox_inches="tight")
     plt.close("all")
-    true_path = seq_dir / "depth_true" / f"{kitti.frame_name(frame)}.npy"
+    true_path = seq_dir / kitti.DEPTH_TRUE / f"{kitti.frame_name(frame)}.npy"
     if true_path.is_file():
         centres, err, _ = depth.error_by_distance(stereo, kitti.read_depth(true_path))
         viz.error_vs_distance(centres, err, label="stereo (SGBM)", title="median depth error vs distance")

@@ -15,14 +15,26 @@ do not copy that.)
 Pixel coordinates (u, v) are column and row with pixel (i, j)'s centre at u = i, v = j.
 Functions that only multiply and index accept numpy arrays or torch tensors alike and
 return the same kind.
+
+`Camera` bundles what projecting into camera 2 needs over the T frames of a sample (P2,
+Tr, the per-frame transforms and the image size), as one value that the cross-attention
+and the model take.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
-from voxformer_edu.kitti import GRID_SHAPE, VOX_ORIGIN, VOXEL_SIZE
+from voxformer_edu.grid import BENCHMARK_GRID, VoxelGrid
+
+__all__ = [
+    "Camera", "transform_points", "split_projection", "backproject_depth", "depth_to_lidar", "points_to_voxels",
+    "voxelize", "depth_to_m_in", "downsample_occupancy", "project_to_image", "image_hits", "normalize_pixels",
+    "lidar_poses", "relative_transform",
+]
 
 
 def _inv(T):
@@ -111,43 +123,29 @@ def depth_to_lidar(depth, P2, Tr):
     return transform_points(velo_from_cam0, points_cam2 - t)  # cam2 -> cam0 -> LiDAR
 
 
-def voxel_centers(shape=GRID_SHAPE, voxel_size=VOXEL_SIZE, origin=VOX_ORIGIN):
-    """Centres of every voxel of a grid in the LiDAR frame.
-
-    Args:
-        shape: (X, Y, Z) voxels; (128, 128, 16) with voxel_size 0.4 is the query grid.
-        voxel_size: edge length in metres.
-        origin: outer corner of voxel (0, 0, 0) in metres.
-
-    Returns:
-        float64 array (X, Y, Z, 3): centre of voxel (i, j, k) = origin + (idx + 0.5) * size.
-    """
-    axes = [origin[a] + (np.arange(n) + 0.5) * voxel_size for a, n in enumerate(shape)]
-    return np.stack(np.meshgrid(*axes, indexing="ij"), -1)  # (X, Y, Z, 3)
-
-
-def points_to_voxels(points, shape=GRID_SHAPE, voxel_size=VOXEL_SIZE, origin=VOX_ORIGIN):
+def points_to_voxels(points, grid: VoxelGrid = BENCHMARK_GRID):
     """Voxel index of each point, and whether it falls inside the grid.
 
     Args:
         points: (N, 3) LiDAR-frame points in metres.
+        grid: the voxel grid (default the benchmark's 256 x 256 x 32 of 0.2 m).
 
     Returns:
         idx: int64 (N, 3) voxel indices (meaningful where `inside`).
         inside: bool (N,) true for points inside the volume.
     """
     if isinstance(points, torch.Tensor):
-        o = torch.tensor(origin, dtype=points.dtype, device=points.device)
-        n = torch.tensor(shape, device=points.device)
-        idx = torch.floor((points - o) / voxel_size).long()
+        o = torch.tensor(grid.origin, dtype=points.dtype, device=points.device)
+        n = torch.tensor(grid.shape, device=points.device)
+        idx = torch.floor((points - o) / grid.voxel_size).long()
     else:
-        o, n = np.asarray(origin, dtype=points.dtype), np.asarray(shape)
-        idx = np.floor((points - o) / voxel_size).astype(np.int64)
+        o, n = np.asarray(grid.origin, dtype=points.dtype), np.asarray(grid.shape)
+        idx = np.floor((points - o) / grid.voxel_size).astype(np.int64)
     inside = ((idx >= 0) & (idx < n)).all(-1)
     return idx, inside
 
 
-def voxelize(points, shape=GRID_SHAPE, voxel_size=VOXEL_SIZE, origin=VOX_ORIGIN):
+def voxelize(points, grid: VoxelGrid = BENCHMARK_GRID):
     """M_in: mark every voxel that holds at least one point (paper §3.3).
 
     Points outside the volume do not belong to the scene being completed and are not
@@ -155,18 +153,25 @@ def voxelize(points, shape=GRID_SHAPE, voxel_size=VOXEL_SIZE, origin=VOX_ORIGIN)
 
     Args:
         points: (N, 3) LiDAR-frame points in metres.
+        grid: the voxel grid (default the benchmark's 256 x 256 x 32 of 0.2 m).
 
     Returns:
         bool (X, Y, Z) occupancy grid, same kind as `points`.
     """
-    idx, inside = points_to_voxels(points, shape, voxel_size, origin)
+    idx, inside = points_to_voxels(points, grid)
     idx = idx[inside]
     if isinstance(points, torch.Tensor):
-        grid = torch.zeros(tuple(shape), dtype=torch.bool, device=points.device)
+        occupied = torch.zeros(grid.shape, dtype=torch.bool, device=points.device)
     else:
-        grid = np.zeros(tuple(shape), dtype=bool)
-    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return grid
+        occupied = np.zeros(grid.shape, dtype=bool)
+    occupied[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return occupied
+
+
+def depth_to_m_in(depth, P2, Tr):
+    """M_in of a depth map: Eq. 1's pseudo point cloud (`depth_to_lidar`), voxelized on the
+    benchmark grid (`voxelize`). bool (256, 256, 32), same kind as `depth`."""
+    return voxelize(depth_to_lidar(depth, P2, Tr))
 
 
 def downsample_occupancy(occupied, factor=2):
@@ -265,3 +270,68 @@ def relative_transform(poses, Tr, ref: int, tgt: int):
     """
     L = lidar_poses(poses[[ref, tgt]], Tr)
     return _inv(L[1]) @ L[0]
+
+
+@dataclass
+class Camera:
+    """Camera 2 over the T frames of B samples: what projecting a voxel into its images needs.
+
+    P2: Tensor of shape (B, 3, 4) giving camera 2's projection matrix (pixels).
+    Tr: Tensor of shape (B, 4, 4) giving the LiDAR -> camera-0 transform (metres).
+    lidar_to_frame: Tensor of shape (B, T, 4, 4) giving, per frame t, the transform from
+        the current LiDAR frame to frame t's LiDAR frame (identity for the current frame).
+    image_hw: (H, W) of the images in pixels.
+    """
+
+    P2: torch.Tensor
+    Tr: torch.Tensor
+    lidar_to_frame: torch.Tensor
+    image_hw: tuple[int, int]
+
+    def __post_init__(self):
+        B, T = self.lidar_to_frame.shape[:2] if self.lidar_to_frame.dim() == 4 else (-1, -1)
+        if self.P2.shape != (B, 3, 4) or self.Tr.shape != (B, 4, 4) or self.lidar_to_frame.shape != (B, T, 4, 4):
+            raise ValueError(
+                f"Camera: expected P2 (B, 3, 4), Tr (B, 4, 4), lidar_to_frame (B, T, 4, 4); got {tuple(self.P2.shape)}, "
+                f"{tuple(self.Tr.shape)}, {tuple(self.lidar_to_frame.shape)}"
+            )
+        self.image_hw = (int(self.image_hw[0]), int(self.image_hw[1]))
+
+    @classmethod
+    def from_calib(cls, calib: dict, image_hw: tuple[int, int], lidar_to_frame=None) -> "Camera":
+        """One sample's camera (B = 1) from `kitti.read_calib`'s dict; `lidar_to_frame`
+        (T, 4, 4) defaults to the identity (T = 1, VoxFormer-S)."""
+        poses = np.eye(4)[None] if lidar_to_frame is None else lidar_to_frame
+        as64 = lambda m: torch.as_tensor(np.asarray(m), dtype=torch.float64)[None]  # noqa: E731
+        return cls(as64(calib["P2"]), as64(calib["Tr"]), as64(poses), image_hw)
+
+    @property
+    def n_frames(self) -> int:
+        """T."""
+        return self.lidar_to_frame.shape[1]
+
+    def to(self, device=None, dtype=None) -> "Camera":
+        """The same camera with its matrices on `device` in `dtype`."""
+        move = lambda m: m.to(device=device, dtype=dtype)  # noqa: E731
+        return Camera(move(self.P2), move(self.Tr), move(self.lidar_to_frame), self.image_hw)
+
+    def project(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """P(p, t) of Eq. 4: points of the current LiDAR frame projected into every frame's
+        image with the full P2 (its 4th column, camera 2's offset from camera 0, included).
+
+        Args:
+            points: Tensor of shape (B, N, 3) giving 3D points (voxel centres) in the
+                current frame's LiDAR coordinates, metres.
+
+        Returns:
+            reference: Tensor of shape (B, T, N, 2) giving the points as normalised image
+                coordinates (x, y) (see `normalize_pixels`); in [0, 1] where `hit`.
+            hit: bool Tensor of shape (B, T, N): depth > 0 and inside the image.
+        """
+        B, N, _ = points.shape
+        if points.shape != (self.P2.shape[0], N, 3):
+            raise ValueError(f"Camera.project: points must be (B={self.P2.shape[0]}, N, 3), got {tuple(points.shape)}")
+        to_frame = self.lidar_to_frame.to(points.dtype)
+        in_frame = points[:, None] @ to_frame[..., :3, :3].transpose(-1, -2) + to_frame[..., None, :3, 3]  # (B, T, N, 3)
+        uv, depth = project_to_image(in_frame, self.P2[:, None], self.Tr[:, None])  # (B, T, N, 2), (B, T, N)
+        return normalize_pixels(uv, self.image_hw), image_hits(uv, depth, self.image_hw)

@@ -20,13 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
+from voxformer_edu.grid import BENCHMARK_GRID
+
 # ----------------------------------------------------------------------------------------
 # The grid (LiDAR/velodyne frame: x forward, y left, z up; metres)
 
-GRID_SHAPE = (256, 256, 32)  # (X, Y, Z) voxels, indexed [x, y, z], z fastest in memory
-VOXEL_SIZE = 0.2  # metres per voxel edge
-VOX_ORIGIN = (0.0, -25.6, -2.0)  # metres, the outer corner of voxel (0, 0, 0)
-N_VOXELS = GRID_SHAPE[0] * GRID_SHAPE[1] * GRID_SHAPE[2]  # 2,097,152
+GRID_SHAPE = BENCHMARK_GRID.shape  # (256, 256, 32) voxels, indexed [x, y, z], z fastest in memory
+VOXEL_SIZE = BENCHMARK_GRID.voxel_size  # 0.2 metres per voxel edge
+VOX_ORIGIN = BENCHMARK_GRID.origin  # (0, -25.6, -2.0) metres, the outer corner of voxel (0, 0, 0)
+N_VOXELS = BENCHMARK_GRID.n_voxels  # 2,097,152
 IMAGE_CROP = (370, 1220)  # (rows, cols) kept from the top-left of every image
 LABELLED_EVERY = 5  # the SSC ground truth exists for every 5th frame
 IGNORE = 255  # train id of voxels that no metric or loss looks at
@@ -192,13 +194,28 @@ def _check_size(path: Path, data: np.ndarray, expected: int, what: str, shape=GR
         )
 
 
-def _atomic_write(path: Path, payload: bytes) -> None:
-    """Write bytes to a temporary file beside `path`, then rename it into place."""
+def atomic_write(path: str | os.PathLike, write) -> None:
+    """Write a file so that `path` never holds a half-written one: `write(tmp)` writes a
+    temporary file beside it (a name of its own per process), which is then renamed into
+    place. The parent folder is created when missing.
+
+    Args:
+        path: the file to write.
+        write: a function of one `Path`, the temporary file to write (bytes, `np.save`,
+            `torch.save`, ...); it must write exactly that path.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(payload)
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _write_bytes(path: Path, payload: bytes) -> None:
+    atomic_write(path, lambda tmp: tmp.write_bytes(payload))
 
 
 def pack_bits(grid: np.ndarray) -> np.ndarray:
@@ -238,7 +255,7 @@ def write_bin(path: str | os.PathLike, grid: np.ndarray, shape=GRID_SHAPE) -> No
         raise ValueError(f"write_bin({path}): grid has shape {grid.shape}, expected {tuple(shape)}")
     if not np.isin(grid, (0, 1)).all():
         raise ValueError(f"write_bin({path}): grid must hold only 0/1 or booleans")
-    _atomic_write(Path(path), pack_bits(grid).tobytes())
+    _write_bytes(Path(path), pack_bits(grid).tobytes())
 
 
 def read_label(path: str | os.PathLike) -> np.ndarray:
@@ -267,7 +284,7 @@ def write_label(path: str | os.PathLike, raw: np.ndarray) -> None:
     if raw.shape != GRID_SHAPE:
         raise ValueError(f"write_label({path}): labels have shape {raw.shape}, expected {GRID_SHAPE}")
     raw_to_train(raw, f"write_label({path})")
-    _atomic_write(Path(path), raw.astype("<u2").reshape(-1).tobytes())
+    _write_bytes(Path(path), raw.astype("<u2").reshape(-1).tobytes())
 
 
 # ----------------------------------------------------------------------------------------
@@ -320,7 +337,7 @@ def write_calib(path: str | os.PathLike, calib: dict[str, np.ndarray]) -> None:
     for key in CALIB_KEYS:
         mat = np.asarray(calib[key], dtype=np.float64)[:3, :4]
         lines.append(f"{key}: " + " ".join(f"{v:.12e}" for v in mat.reshape(-1)))
-    _atomic_write(Path(path), ("\n".join(lines) + "\n").encode())
+    _write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
 
 
 def read_poses(path: str | os.PathLike) -> np.ndarray:
@@ -356,7 +373,7 @@ def write_poses(path: str | os.PathLike, poses: np.ndarray) -> None:
     """Write float (F, 4, 4) or (F, 3, 4) camera-0 poses in KITTI's text format."""
     poses = np.asarray(poses, dtype=np.float64)[:, :3, :4]
     lines = [" ".join(f"{v:.12e}" for v in p.reshape(-1)) for p in poses]
-    _atomic_write(Path(path), ("\n".join(lines) + "\n").encode())
+    _write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
 
 
 def read_image(path: str | os.PathLike, crop: bool = True) -> np.ndarray:
@@ -394,7 +411,7 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 6])
     if not ok:
         raise ValueError(f"write_image({path}): PNG encoding failed")
-    _atomic_write(Path(path), buf.tobytes())
+    _write_bytes(Path(path), buf.tobytes())
 
 
 def read_depth(path: str | os.PathLike, crop: bool = True) -> np.ndarray:
@@ -431,11 +448,13 @@ def write_depth(path: str | os.PathLike, depth: np.ndarray, dtype=np.float32) ->
     float32 is the usual format of a stereo network's output; float16 halves the file
     (its spacing is 3 cm at 50 m), which `read_depth` reads back as float32.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npy")
-    np.save(tmp, np.asarray(depth, dtype=dtype))
-    os.replace(tmp, path)
+    depth = np.asarray(depth, dtype=dtype)
+
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: np.save would append ".npy" to the name
+            np.save(f, depth)
+
+    atomic_write(path, save)
 
 
 # ----------------------------------------------------------------------------------------
@@ -452,9 +471,30 @@ def frame_name(frame: int) -> str:
     return f"{int(frame):06d}"
 
 
+# The folders of a sequence, by what they hold.
+IMAGES_LEFT = "image_2"  # camera 2 (left colour), NNNNNN.png
+IMAGES_RIGHT = "image_3"  # camera 3 (right colour), NNNNNN.png
+VOXELS = "voxels"  # the SSC ground truth, NNNNNN.bin .label .invalid .occluded (every 5th frame)
+DEPTH = "depth"  # external depth maps, NNNNNN.npy (float32 metres, camera 2)
+DEPTH_TRUE = "depth_true"  # the generator's true depth, NNNNNN.npy
+PROPOSALS = "proposals"  # stage 1's M_out, NNNNNN.bin on the 1:2 grid (`pipeline.write_proposals`)
+PREDICTIONS = "predictions"  # exported predictions, NNNNNN.label (raw ids)
+
+
+def frame_path(root: str | os.PathLike, sequence: str | int, folder: str, frame: int, suffix: str) -> Path:
+    """ROOT/sequences/XX/FOLDER/NNNNNN.SUFFIX, e.g. frame_path(root, 8, VOXELS, 5, ".label")
+    is ROOT/sequences/08/voxels/000005.label."""
+    return sequence_dir(root, sequence) / folder / f"{frame_name(frame)}{suffix}"
+
+
+def has_labels(root: str | os.PathLike, sequence: str | int) -> bool:
+    """True when the sequence has a voxels/ folder (a labelled split)."""
+    return (sequence_dir(root, sequence) / VOXELS).is_dir()
+
+
 def labelled_frames(root: str | os.PathLike, sequence: str | int) -> list[int]:
     """Frame indices that have a `voxels/NNNNNN.label`, sorted."""
-    vox = sequence_dir(root, sequence) / "voxels"
+    vox = sequence_dir(root, sequence) / VOXELS
     if not vox.is_dir():
         raise KittiFormatError(f"{vox}: no voxels/ folder (is this a SemanticKITTI SSC root?)")
     return sorted(int(p.stem) for p in vox.glob("*.label") if p.stem.isdigit())

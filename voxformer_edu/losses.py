@@ -12,6 +12,9 @@ voxels whose target is 255 (invalid or unlabelled):
 - `geo_scal_loss`, MonoScene's geometric scene-class affinity: the same three terms for
   the binary split occupied / empty, with p_occ = 1 - p_empty.
 
+`ssc_loss` is their sum (the release's weights, all 1), the loss of VoxFormer and of the
+LMSCNet* baseline.
+
 Stage 1 (§3.3, depth correction) is trained with `occupancy_bce_loss`: binary
 cross-entropy of the occupancy network's two logits against the 1:2 (128 x 128 x 16)
 target read as occupied (train id 1..19) / empty (0), 255 ignored.
@@ -29,6 +32,11 @@ import torch
 import torch.nn.functional as F
 
 from voxformer_edu.kitti import IGNORE, N_CLASSES
+
+__all__ = [
+    "SEMANTIC_KITTI_FREQUENCIES", "frequencies_from_targets", "class_weights", "ce_ssc_loss", "sem_scal_loss",
+    "geo_scal_loss", "ssc_loss", "occupancy_bce_loss",
+]
 
 # SemanticKITTI voxel counts per train id 0..19 over the training split (the table LMSCNet,
 # MonoScene and VoxFormer use): 0 empty, 1 car, ..., 19 traffic-sign.
@@ -308,6 +316,25 @@ def geo_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------------------
 # Stage 1
+
+
+def ssc_loss(logits: torch.Tensor, target: torch.Tensor, class_weights: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The release's stage-2 loss: ce_ssc + sem_scal + geo_scal (weights 1).
+
+    Args:
+        logits: Tensor of shape (B, 20, X, Y, Z) giving the model's class scores.
+        target: integer Tensor of shape (B, X, Y, Z) giving train ids, 255 ignored.
+        class_weights: Tensor of shape (20,) giving Eq. 6's w_c.
+
+    Returns:
+        {"loss": the sum, "ce_ssc", "sem_scal", "geo_scal": its terms}, scalar tensors.
+    """
+    parts = {
+        "ce_ssc": ce_ssc_loss(logits, target, class_weights),
+        "sem_scal": sem_scal_loss(logits, target),
+        "geo_scal": geo_scal_loss(logits, target),
+    }
+    return {"loss": sum(parts.values()), **parts}
 
 
 def occupancy_bce_loss(logits: torch.Tensor, target: torch.Tensor, pos_weight: float | None = None) -> torch.Tensor:

@@ -23,16 +23,19 @@ import numpy as np
 import torch
 
 from voxformer_edu import kitti
+from voxformer_edu.grid import BENCHMARK_GRID, RANGES_M
+
+__all__ = [
+    "RANGES", "DEFAULT_RANGES", "crop_to_range", "SSCMetrics", "RangeMetrics", "voxel_errors", "evaluate_predictions",
+    "results_to_json", "format_results", "PAPER_TABLE1",
+]
 
 # Range (metres ahead of the car) -> ((x_start, x_stop), (y_start, y_stop)) in voxel
-# indices of the 256 x 256 x 32 grid; z is always whole. Each volume is range x range
-# metres, centred on the car sideways: 12.8 m keeps y in [-6.4, 6.4) m.
-RANGES = {
-    12.8: ((0, 64), (96, 160)),
-    25.6: ((0, 128), (64, 192)),
-    51.2: ((0, 256), (0, 256)),
-}
-DEFAULT_RANGES = (12.8, 25.6, 51.2)
+# indices of the 256 x 256 x 32 grid (`grid.VoxelGrid.range_slices`); z is always whole.
+# Each volume is range x range metres, centred on the car sideways: 12.8 m keeps y in
+# [-6.4, 6.4) m.
+RANGES = {r: tuple((s.start, s.stop) for s in BENCHMARK_GRID.range_slices(r)[:2]) for r in RANGES_M}
+DEFAULT_RANGES = RANGES_M
 
 
 def _ratio(num, den):
@@ -70,18 +73,17 @@ def crop_to_range(grid, range_m):
         of shape (..., R, R, 32) with R = range_m / 0.2.
     """
     X, Y, Z = tuple(grid.shape[-3:]) if len(grid.shape) >= 3 else (0, 0, 0)
-    GX, GY, GZ = kitti.GRID_SHAPE
+    GX, GY, GZ = BENCHMARK_GRID.shape
     if not (X and GX % X == 0 and X * GY == Y * GX and X * GZ == Z * GX):
         raise ValueError(
             f"crop_to_range: grid has shape {tuple(grid.shape)}, expected (..., {GX}, {GY}, {GZ}) (the full "
             f"SSC grid) or a coarser copy of it such as (..., {GX // 2}, {GY // 2}, {GZ // 2})"
         )
     try:
-        (x0, x1), (y0, y1) = RANGES[float(range_m)]
-    except (KeyError, ValueError, TypeError):
+        slices = BENCHMARK_GRID.at_shape((X, Y, Z)).range_slices(range_m)
+    except (ValueError, TypeError):
         raise ValueError(f"crop_to_range: unknown range {range_m!r}, expected one of {list(RANGES)}") from None
-    f = GX // X  # benchmark voxels per voxel of this grid along each axis
-    return grid[..., x0 // f : x1 // f, y0 // f : y1 // f, :]
+    return grid[(..., *slices)]
 
 
 class SSCMetrics:
@@ -275,15 +277,13 @@ def evaluate_predictions(dataset_root, predictions_root, sequences, ranges=DEFAU
     metrics = RangeMetrics(ranges)
     for sequence in sequences:
         frames = kitti.labelled_frames(dataset_root, sequence)
-        voxels_dir = kitti.sequence_dir(dataset_root, sequence) / "voxels"
+        voxels_dir = kitti.sequence_dir(dataset_root, sequence) / kitti.VOXELS
         if not frames:
             raise kitti.KittiFormatError(f"{voxels_dir}: no NNNNNN.label ground-truth files")
-        predictions_dir = kitti.sequence_dir(predictions_root, sequence) / "predictions"
         for frame in frames:
-            name = kitti.frame_name(frame)
-            label_path = voxels_dir / f"{name}.label"
-            invalid_path = voxels_dir / f"{name}.invalid"
-            prediction_path = predictions_dir / f"{name}.label"
+            label_path = kitti.frame_path(dataset_root, sequence, kitti.VOXELS, frame, ".label")
+            invalid_path = kitti.frame_path(dataset_root, sequence, kitti.VOXELS, frame, ".invalid")
+            prediction_path = kitti.frame_path(predictions_root, sequence, kitti.PREDICTIONS, frame, ".label")
             for path, what in ((invalid_path, "ground-truth invalid mask"), (prediction_path, "prediction")):
                 if not path.is_file():
                     raise kitti.KittiFormatError(f"{path}: {what} file not found")

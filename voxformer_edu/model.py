@@ -43,7 +43,6 @@ never reads: 43,051,924 + 14,964,736 = 58,016,660, within 0.2 % of 57.90 M.
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass, field
 
 import torch
@@ -54,10 +53,19 @@ from torch import Tensor
 from voxformer_edu import geometry, queries
 from voxformer_edu.attention import CrossAttentionLayer, SelfAttentionLayer
 from voxformer_edu.backbone import ImageBackbone, ImageBackboneConfig, normalize_images
-from voxformer_edu.data import OFFSETS_S, OFFSETS_T
-from voxformer_edu.kitti import GRID_SHAPE, N_CLASSES, VOX_ORIGIN, VOXEL_SIZE
-from voxformer_edu.queries import QUERY_GRID, Proposals, VoxelQueries
+from voxformer_edu.geometry import Camera
+from voxformer_edu.grid import BENCHMARK_GRID, QUERY_GRID, VoxelGrid
+from voxformer_edu.kitti import N_CLASSES
+from voxformer_edu.queries import Proposals, VoxelQueries
 
+__all__ = [
+    "OFFSETS_S", "OFFSETS_T", "VoxFormerConfig", "VoxFormer", "OutputHead", "upsample_to_benchmark",
+    "parameter_table", "RESNET50_LAYER4_PARAMETERS",
+]
+
+GRID_SHAPE = BENCHMARK_GRID.shape  # (256, 256, 32)
+OFFSETS_S = (0,)  # VoxFormer-S: the current frame only
+OFFSETS_T = (0, -12, -9, -6, -3)  # VoxFormer-T: current first, then 4 earlier frames (the release's offsets)
 RESNET50_LAYER4_PARAMETERS = 14_964_736  # ResNet-50's layer4, counted in the paper's 57.90 M but never built here
 
 
@@ -66,8 +74,7 @@ class VoxFormerConfig:
     """Shape of stage 2; the defaults are the paper's VoxFormer-S (`paper`)."""
 
     backbone: ImageBackboneConfig = field(default_factory=ImageBackboneConfig.paper)  # F^2D; its out_channels must equal d
-    query_grid: tuple[int, int, int] = QUERY_GRID  # (h, w, z) voxel queries, indexed [x, y, z]
-    voxel_size: float = 0.4  # metres per query voxel edge; query_grid · voxel_size = the 51.2 x 51.2 x 6.4 m volume
+    query_grid: tuple[int, int, int] = QUERY_GRID.shape  # (h, w, z) voxel queries over the SSC volume, indexed [x, y, z]
     d: int = 128  # embedding dimension of queries, image features and voxel features
     n_cross: int = 3  # deformable cross-attention layers (Eq. 4)
     n_self: int = 2  # 3D deformable self-attention layers (Eq. 5)
@@ -75,7 +82,7 @@ class VoxFormerConfig:
     points: int = 8  # sampling points P per head (and per frame in cross-attention)
     ffn_dim: int = 256  # hidden width of every layer's feed-forward network
     dropout: float = 0.1  # dropout on attention updates and in the feed-forward networks
-    frame_offsets: tuple[int, ...] = OFFSETS_S  # frames relative to the current one, current first (data.OFFSETS_S/_T)
+    frame_offsets: tuple[int, ...] = OFFSETS_S  # frames relative to the current one, current first (OFFSETS_S/_T)
     output_shape: tuple[int, int, int] = GRID_SHAPE  # (X, Y, Z) of the logits; divides the benchmark grid 256 x 256 x 32
     n_classes: int = N_CLASSES  # empty + 19 semantic classes
 
@@ -83,6 +90,11 @@ class VoxFormerConfig:
     def n_frames(self) -> int:
         """T, the number of images per sample."""
         return len(self.frame_offsets)
+
+    @property
+    def queries(self) -> VoxelGrid:
+        """The query grid: the SSC volume cut into `query_grid` voxels (0.4 m for the paper)."""
+        return BENCHMARK_GRID.at_shape(self.query_grid)
 
     @classmethod
     def paper(cls, temporal: bool = False, pretrained: str | None = None) -> "VoxFormerConfig":
@@ -105,7 +117,6 @@ class VoxFormerConfig:
         return cls(
             backbone=ImageBackboneConfig.tiny(),
             query_grid=(64, 64, 8),
-            voxel_size=0.8,
             d=32,
             n_cross=1,
             n_self=1,
@@ -124,13 +135,10 @@ def _check_config(config: VoxFormerConfig) -> None:
             f"VoxFormerConfig: the backbone gives {config.backbone.out_channels} channels but d={config.d}; "
             "image features and queries must share d"
         )
-    extent = [n * VOXEL_SIZE for n in GRID_SHAPE]  # metres spanned by the SSC volume per axis
-    spans = [n * config.voxel_size for n in config.query_grid]
-    if any(abs(s - e) > 1e-6 for s, e in zip(spans, extent)):
-        raise ValueError(
-            f"VoxFormerConfig: query_grid {config.query_grid} of {config.voxel_size} m voxels spans {spans} m, "
-            f"but the SSC volume is {extent} m"
-        )
+    try:
+        config.queries
+    except ValueError as exc:
+        raise ValueError(f"VoxFormerConfig.query_grid: {exc}") from None
     if any(g % n for g, n in zip(GRID_SHAPE, config.output_shape)):
         raise ValueError(f"VoxFormerConfig: output_shape {config.output_shape} must divide the benchmark grid {GRID_SHAPE}")
     if not config.frame_offsets or config.frame_offsets[0] != 0:
@@ -204,7 +212,7 @@ class VoxFormer(nn.Module):
             SelfAttentionLayer(c.d, c.heads, c.points, c.ffn_dim, c.dropout) for _ in range(c.n_self)
         )
         self.head = OutputHead(c.d, c.n_classes, c.output_shape)
-        centres = geometry.voxel_centers(c.query_grid, c.voxel_size, VOX_ORIGIN)  # (h, w, z, 3)
+        centres = c.queries.centres()  # (h, w, z, 3)
         self.register_buffer(
             "voxel_centres", torch.as_tensor(centres, dtype=torch.float32).reshape(-1, 3), persistent=False
         )  # (Nq, 3), metres, LiDAR frame, x-major like the query table
@@ -255,44 +263,44 @@ class VoxFormer(nn.Module):
         factor = tuple(n // g for n, g in zip(m_out.shape[1:], (h, w, z)))
         return queries.propose(geometry.downsample_occupancy(m_out, factor))  # (B, h, w, z)
 
-    def _prepare_inputs(self, images, P2, Tr, lidar_to_frame) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Shape checks; everything onto the model's device, the matrices in its dtype."""
+    def _prepare_inputs(self, images: Tensor, camera: Camera) -> tuple[Tensor, Camera]:
+        """Shape checks; everything onto the model's device, the camera in its dtype."""
         dtype, device = self.voxel_centres.dtype, self.voxel_centres.device
         T = self.config.n_frames
         images = torch.as_tensor(images, device=device)
         if images.ndim != 5 or images.shape[1] != T or images.shape[-1] != 3 or images.dtype != torch.uint8:
             raise ValueError(f"images must be uint8 (B, T={T}, H, W, 3), got {images.dtype} {tuple(images.shape)}")
-        B = images.shape[0]
-        P2, Tr, lidar_to_frame = (torch.as_tensor(m, dtype=dtype, device=device) for m in (P2, Tr, lidar_to_frame))
-        if P2.shape != (B, 3, 4) or Tr.shape != (B, 4, 4) or lidar_to_frame.shape != (B, T, 4, 4):
+        B, _, H, W, _ = images.shape
+        if camera.P2.shape[0] != B or camera.n_frames != T or camera.image_hw != (H, W):
             raise ValueError(
-                f"expected P2 ({B}, 3, 4), Tr ({B}, 4, 4), lidar_to_frame ({B}, {T}, 4, 4); got "
-                f"{tuple(P2.shape)}, {tuple(Tr.shape)}, {tuple(lidar_to_frame.shape)}"
+                f"camera must hold B={B} samples of T={T} frames of {H} x {W} images, got {camera.P2.shape[0]} of "
+                f"{camera.n_frames} of {camera.image_hw[0]} x {camera.image_hw[1]}"
             )
-        return images, P2, Tr, lidar_to_frame
+        return images, camera.to(device, dtype)
 
-    def forward(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor, m_out: Tensor | Proposals) -> Tensor:
+    def forward(self, images: Tensor, camera: Camera, m_out: Tensor | Proposals, trace: dict | None = None) -> Tensor:
         """Semantic scene completion logits from the images and stage 1's occupancy.
 
         Args:
             images: uint8 Tensor of shape (B, T, H, W, 3) giving RGB images of the T =
                 len(config.frame_offsets) frames, current first.
-            P2: Tensor of shape (B, 3, 4) giving camera 2's projection matrix (pixels).
-            Tr: Tensor of shape (B, 4, 4) giving the LiDAR -> camera-0 transform (metres).
-            lidar_to_frame: Tensor of shape (B, T, 4, 4) giving, per frame, the transform
-                from the current LiDAR frame to that frame's LiDAR frame (identity first).
+            camera: `geometry.Camera` of the B samples' T frames (P2, Tr, the transforms
+                from the current LiDAR frame to each frame's, the image size H x W).
             m_out: bool Tensor of shape (B, X, Y, Z) giving stage 1's occupancy on the
                 query grid or a multiple of it (paper: (B, 128, 128, 16)), or a
                 `queries.Proposals`; see `propose`. No proposal at all is fine: every voxel
                 then starts as the mask token.
+            trace: a dict to receive what the first cross-attention layer is given
+                ("query", "query_pos", "centres", "mask", "features", "camera"), for
+                `predict_with_attention`; None keeps nothing.
 
         Returns:
             Tensor of shape (B, n_classes, X, Y, Z) = (B, 20, *config.output_shape) giving
             unnormalised class scores per voxel of the output grid, indexed [x, y, z] in the
             current LiDAR frame.
         """
-        images, P2, Tr, lidar_to_frame = self._prepare_inputs(images, P2, Tr, lidar_to_frame)
-        B, T, H, W, _ = images.shape
+        images, camera = self._prepare_inputs(images, camera)
+        B = images.shape[0]
         grid = self.config.query_grid
 
         # 1. Image features F^2D of every frame.
@@ -306,8 +314,10 @@ class VoxFormer(nn.Module):
         centres = self.voxel_centres[proposals.index]  # (B, Np, 3), metres, current LiDAR frame
 
         # 3. Deformable cross-attention from the proposals to their hit views (Eq. 4).
+        if trace is not None:
+            trace.update(query=x, query_pos=pos, centres=centres, mask=proposals.mask, features=[features], camera=camera)
         for layer in self.cross_layers:
-            x = layer(x, pos, centres, [features], P2, Tr, lidar_to_frame, (H, W), proposals.mask)  # (B, Np, d)
+            x = layer(x, pos, centres, [features], camera, proposals.mask)  # (B, Np, d)
 
         # 4. F^3D: the updated proposals at their voxels, the mask token everywhere else.
         voxels = self.queries.complete(x, proposals)  # (B, Nq, d)
@@ -321,11 +331,11 @@ class VoxFormer(nn.Module):
         return self.head(voxels, grid)  # (B, n_classes, X, Y, Z)
 
     @torch.no_grad()
-    def predict_with_attention(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor,
+    def predict_with_attention(self, images: Tensor, camera: Camera,
                                m_out: Tensor | Proposals) -> tuple[Tensor, dict[str, Tensor]]:
         """`predict`, and where its first cross-attention layer (Eq. 4) sampled the images,
-        for figures and recordings: one forward pass, whose first layer's inputs are caught
-        on the way and handed to `DeformableCrossAttention.sampling`.
+        for figures and recordings: one forward pass that keeps the first layer's inputs
+        (`forward`'s `trace`), handed to `DeformableCrossAttention.sampling`.
 
         Arguments as in `forward`; runs without gradients in the model's current mode.
 
@@ -339,31 +349,19 @@ class VoxFormer(nn.Module):
             "weights": (B, T, Np, M, 1, P) their attention weights (each head sums to 1);
             "hit": bool (B, T, Np), the views a proposal projects into.
         """
-        attn = self.cross_layers[0].attn
+        # 1. The forward pass, keeping the first cross-attention's inputs.
         seen = {}
-
-        def keep_inputs(module, args, kwargs):
-            bound = inspect.signature(module.forward).bind(*args, **kwargs)
-            bound.apply_defaults()
-            seen.update(bound.arguments)
-
-        # 1. The forward pass, keeping the first cross-attention's arguments.
-        handle = attn.register_forward_pre_hook(keep_inputs, with_kwargs=True)
-        try:
-            labels = self.predict(images, P2, Tr, lidar_to_frame, m_out)
-        finally:
-            handle.remove()
+        labels = upsample_to_benchmark(self(images, camera, m_out, trace=seen).argmax(1))  # (B, 256, 256, 32)
         # 2. Its sampling locations, normalised -> pixels (`geometry.normalize_pixels` inverted).
-        features, (H, W) = seen["features"], seen["image_hw"]
-        shapes = torch.tensor([tuple(f.shape[-2:]) for f in features], device=labels.device)  # (L, 2) as (H_l, W_l)
-        locations, weights, hit = attn.sampling(seen["query"], seen["query_pos"], seen["reference_points"], shapes,
-                                                seen["P2"], seen["Tr"], seen["lidar_to_frame"], (H, W), seen["mask"])
+        H, W = seen["camera"].image_hw
+        shapes = torch.tensor([tuple(f.shape[-2:]) for f in seen["features"]], device=labels.device)  # (L, 2) as (H_l, W_l)
+        locations, weights, hit = self.cross_layers[0].attn.sampling(seen["query"], seen["query_pos"], seen["centres"],
+                                                                     shapes, seen["camera"], seen["mask"])
         pixels = locations * torch.tensor([W, H], dtype=locations.dtype, device=locations.device) - 0.5  # (B, T, Np, M, 1, P, 2)
-        return labels, {"centres": seen["reference_points"], "mask": seen["mask"], "pixels": pixels,
-                        "weights": weights, "hit": hit}
+        return labels, {"centres": seen["centres"], "mask": seen["mask"], "pixels": pixels, "weights": weights, "hit": hit}
 
     @torch.no_grad()
-    def predict(self, images: Tensor, P2: Tensor, Tr: Tensor, lidar_to_frame: Tensor, m_out: Tensor | Proposals) -> Tensor:
+    def predict(self, images: Tensor, camera: Camera, m_out: Tensor | Proposals) -> Tensor:
         """Train ids on the benchmark grid, whatever the output grid of the preset.
 
         Arguments as in `forward`. Runs without gradients in the model's current mode
@@ -374,7 +372,7 @@ class VoxFormer(nn.Module):
             voxel, nearest-upsampled (`upsample_to_benchmark`) when the output grid is
             coarser; indexed [x, y, z] in the current LiDAR frame.
         """
-        return upsample_to_benchmark(self(images, P2, Tr, lidar_to_frame, m_out).argmax(1))
+        return upsample_to_benchmark(self(images, camera, m_out).argmax(1))
 
 
 def _count(module: nn.Module) -> int:

@@ -4,7 +4,7 @@ The query grid has h x w x z = 128 x 128 x 16 voxels of 0.4 m (the SSC volume at
 resolution). Each voxel (i, j, k) owns one learnable query of dimension d (the table Q,
 N_q = h·w·z rows) and a learnable positional embedding; one extra learnable vector, the
 mask token m, stands in for every voxel that is not proposed. Voxels are numbered
-x-major, like the SSC files and `geometry.voxel_centers(...).reshape(-1, 3)`:
+x-major, like the SSC files and `grid.VoxelGrid.centres().reshape(-1, 3)`:
 
     index = i·w·z + j·z + k.
 
@@ -38,7 +38,10 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-QUERY_GRID = (128, 128, 16)  # (h, w, z) of the paper's query grid, 0.4 m voxels
+from voxformer_edu.grid import QUERY_GRID
+
+__all__ = ["STRATEGIES", "Proposals", "propose", "gather", "scatter", "index_to_voxel", "VoxelQueries"]
+
 STRATEGIES = ("occupancy", "dense", "random")
 
 
@@ -194,7 +197,7 @@ class VoxelQueries(nn.Module):
     post-norm attention layers forget the scale after their first LayerNorm.)
     """
 
-    def __init__(self, grid: tuple[int, int, int] = QUERY_GRID, d: int = 128):
+    def __init__(self, grid: tuple[int, int, int] = QUERY_GRID.shape, d: int = 128):
         super().__init__()
         h, w, z = grid
         self.grid = (h, w, z)

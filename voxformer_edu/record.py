@@ -31,8 +31,9 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from voxformer_edu.geometry import split_projection
-from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES, VOX_ORIGIN
-from voxformer_edu.viz import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, grid_voxel_size, occupied_voxels
+from voxformer_edu.grid import VoxelGrid
+from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES
+from voxformer_edu.voxels import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, grid_of, occupied_voxels
 
 WORLD = "world"  # root entity: the LiDAR frame, Z up
 
@@ -172,7 +173,7 @@ class Recorder:
             raise ValueError(f"colors must be uint8 of shape ({len(uv)}, 3) or (3,), got {np.shape(colors)}")
         self._log(entity, rr.Points2D(uv + 0.5, colors=colors, radii=radii))
 
-    def log_voxels(self, entity: str, grid, voxel_size=None, origin=VOX_ORIGIN, show_ignored: bool = False,
+    def log_voxels(self, entity: str, grid, voxels: VoxelGrid | None = None, show_ignored: bool = False,
                    color=None) -> None:
         """Log the occupied voxels of a grid as solid boxes at the voxel centres.
 
@@ -185,16 +186,15 @@ class Recorder:
             entity: entity path, e.g. "world/prediction".
             grid: array of shape (X, Y, Z) giving train ids (0..19, 255) or booleans,
                 indexed [x, y, z] in the LiDAR frame.
-            voxel_size: voxel edge in metres; None infers it from the shape (0.2 for
-                256 x 256 x 32, 0.4 for 128 x 128 x 16).
-            origin: (3,) outer corner of voxel (0, 0, 0) in the LiDAR frame, metres.
+            voxels: the `grid.VoxelGrid` of `grid`; None: the SSC volume at its shape
+                (0.2 m voxels for 256 x 256 x 32, 0.4 m for 128 x 128 x 16).
             show_ignored: also draw voxels labelled 255.
             color: optional (3,) uint8 RGB for every box, overriding the class colours
                 (the class ids are still logged, e.g. for an "errors" layer in red).
         """
         grid = check_voxel_grid(grid, "grid")
-        size = grid_voxel_size(grid.shape) if voxel_size is None else float(voxel_size)
-        centres, labels = occupied_voxels(grid, size, origin, hide_ignored=not show_ignored)
+        voxels = grid_of(grid.shape) if voxels is None else voxels
+        centres, labels = occupied_voxels(grid, voxels, hide_ignored=not show_ignored)
         if color is None and labels is None:
             color = OCCUPIED_COLOR
         colors = None
@@ -205,7 +205,7 @@ class Recorder:
             colors = colors.astype(np.uint8).reshape(1, 3)  # (1, 3)
         class_ids = None if labels is None else labels.astype(np.uint16)
         # One half-size and one colour are shared by all boxes (rerun repeats a single value).
-        self._log(entity, rr.Boxes3D(centers=centres, half_sizes=[[size / 2] * 3], class_ids=class_ids,
+        self._log(entity, rr.Boxes3D(centers=centres, half_sizes=[[voxels.voxel_size / 2] * 3], class_ids=class_ids,
                                      colors=colors, fill_mode="solid"))
 
     def close(self) -> None:

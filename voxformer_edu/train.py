@@ -1,35 +1,31 @@
-"""Training (paper §4.1 "implementation details"): one loop for both stages, in one
-process or in many (DistributedDataParallel), and the export of what the stages predict.
+"""Training (paper §4.1 "implementation details"): one loop for the four models of
+`checkpoint.MODELS`, in one process or in many (DistributedDataParallel).
 
 AdamW (lr 2e-4, weight decay 0.01), gradient clipping at 35, a cosine schedule after a
 linear warm-up, fixed seeds, periodic validation with the benchmark's metrics, and
 checkpoints written atomically (a temporary file, then a rename) that resume exactly:
 a resumed run draws the same batches and the same random numbers (dropout included) as
-an uninterrupted one. Checkpoints hold only tensors and plain values, so they load with
-`torch.load(path, weights_only=True)`; the flat `TrainConfig` stored in them rebuilds
-the model (`load_model`).
+an uninterrupted one. Checkpoints (`checkpoint.save_checkpoint`) name their model and hold
+its config, so `pipeline.load_model` rebuilds it from the file alone; they also hold the
+`TrainConfig`, the optimiser and the random-number state for `resume`.
 
-Stage 1 trains Θ_occ (`occupancy.OccupancyNet`) to map M_in, the voxelized depth, to the
-occupancy of the 1:2 ground truth with `losses.occupancy_bce_loss`. With `semantic` the same
-network gets a 20-class head and stage 2's loss: the paper's LMSCNet* baseline (semantics
+"occupancy" trains Θ_occ (`occupancy.OccupancyNet`) to map M_in, the voxelized depth, to
+the occupancy of the 1:2 ground truth with `losses.occupancy_bce_loss`. "lmscnet" gives the
+same network a 20-class head and stage 2's loss: the paper's LMSCNet* baseline (semantics
 from the pseudo point cloud alone, no image features), scored like stage 2.
 
-Stage 2 trains VoxFormer (`model.VoxFormer`; VoxFormer-T with `temporal`) from the images
-and stage 1's occupancy M_out (128 x 128 x 16) with the release's loss,
-`losses.ce_ssc_loss` + `losses.sem_scal_loss` + `losses.geo_scal_loss`, against the target
+"voxformer-s" and "voxformer-t" train VoxFormer (`model.VoxFormer`) from the images and
+stage 1's occupancy M_out (128 x 128 x 16) with the release's loss, `losses.ssc_loss`
+(ce_ssc + sem_scal + geo_scal), against the target
 on the model's output grid: `target_1_2` (128 x 128 x 16) for `tiny`, the full
 256 x 256 x 32 target for `paper`. M_out comes either from a stage-1 model.pt run once per
 frame on M_in when training starts (`stage1_checkpoint`; kept in memory as packed bits), or
-from the packed-bit files that `predict_proposals` (`voxformer-edu predict --stage 1`)
-writes once (`proposals_dir`). Validation is always on the benchmark grid 256 x 256 x 32
-(`VoxFormer.predict`), with the benchmark's scores per range (`metrics.RangeMetrics`).
-`predict_labels` (`voxformer-edu predict --stage 2`) exports raw-id `.label` files, the
-benchmark's submission format, which `voxformer-edu evaluate` scores.
+from the packed-bit files that `pipeline.predict_proposals` (`voxformer-edu predict` with
+a stage-1 checkpoint) writes once (`proposals_dir`). Validation is always on the benchmark grid 256 x 256 x 32
+(`VoxFormer.predict`), with the benchmark's scores per range (`evaluation`).
 
-Several GPUs, several machines. torchrun starts one process per GPU and sets RANK,
-WORLD_SIZE, LOCAL_RANK, MASTER_ADDR and MASTER_PORT; `train` sees them, joins the process
-group (NCCL when CUDA is available, else gloo), runs each process on GPU LOCAL_RANK (or on
-the CPU) and wraps the model in DistributedDataParallel, which averages the gradients of
+Several GPUs, several machines. Under torchrun (`distributed.setup_world`) each process
+runs on GPU LOCAL_RANK (or on the CPU) and `train` wraps the model in DistributedDataParallel, which averages the gradients of
 all processes at every step. `batch_size` is per process: one step sees batch_size x
 world-size samples, rank r taking every world-size-th sample of the `EpochSampler` order
 from position r, so the batches stay a function of (seed, position) and a resumed run
@@ -41,7 +37,7 @@ writes checkpoints; validation frames are shared out among the ranks and their
 confusion matrices summed. Without torchrun the same command trains in one process::
 
     # one machine, 4 GPUs (a step = 4 x batch_size samples)
-    torchrun --nproc_per_node 4 -m voxformer_edu train --stage 2 --preset paper \\
+    torchrun --nproc_per_node 4 -m voxformer_edu train --model voxformer-s --preset paper \\
         --dataset ROOT --train-sequences 00 01 02 03 04 05 06 07 09 10 --val-sequences 08 \\
         --proposals PROPOSALS --pretrained resnet50-0676ba61.pth --out checkpoints/stage2
 
@@ -49,14 +45,14 @@ confusion matrices summed. Without torchrun the same command trains in one proce
     # HOST and --node_rank 1 on the other; OUT on a shared filesystem (rank 0 writes it,
     # every rank reads it on --resume)
     torchrun --nnodes 2 --node_rank 0 --nproc_per_node 4 --master_addr HOST --master_port 29500 \\
-        -m voxformer_edu train --stage 2 ...
+        -m voxformer_edu train --model voxformer-s ...
 
     # the same without fixing the node ranks (c10d rendezvous; run it on both machines)
     torchrun --nnodes 2 --nproc_per_node 4 --rdzv_backend c10d --rdzv_endpoint HOST:29500 \\
-        --rdzv_id stage2 -m voxformer_edu train --stage 2 ...
+        --rdzv_id stage2 -m voxformer_edu train --model voxformer-s ...
 
     # two CPU processes (gloo), to try it on a laptop
-    OMP_NUM_THREADS=1 torchrun --nproc_per_node 2 -m voxformer_edu train --stage 1 ...
+    OMP_NUM_THREADS=1 torchrun --nproc_per_node 2 -m voxformer_edu train --model occupancy ...
 
 `python -m torch.distributed.run` is the same as `torchrun`.
 """
@@ -64,24 +60,23 @@ confusion matrices summed. Without torchrun the same command trains in one proce
 from __future__ import annotations
 
 import math
-import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as tdist
-from torch.utils.data import Dataset, default_collate
 from tqdm import tqdm
 
-from voxformer_edu import geometry, kitti, losses, metrics
-from voxformer_edu.data import OFFSETS_S, SemanticKittiSSC
-from voxformer_edu.model import VoxFormer, VoxFormerConfig, upsample_to_benchmark
-from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet, predict_occupancy
-from voxformer_edu.queries import QUERY_GRID
+from voxformer_edu import distributed, kitti, losses
+from voxformer_edu.checkpoint import MODELS, build_model, load_checkpoint, model_config, save_checkpoint
+from voxformer_edu.data import SemanticKittiSSC
+from voxformer_edu.distributed import World
+from voxformer_edu.evaluation import evaluate_ssc, evaluate_stage1, scalar_scores
+from voxformer_edu.pipeline import Stage1Frames, Stage2Frames, camera_of, load_model
 
-PROPOSAL_BYTES = QUERY_GRID[0] * QUERY_GRID[1] * QUERY_GRID[2] // 8  # 32,768: one packed M_out
+__all__ = ["TrainConfig", "CLASS_WEIGHTS", "check_config", "lr_at", "EpochSampler", "stage2_class_weights", "train"]
+
 CLASS_WEIGHTS = ("semantickitti", "dataset")  # the sources of Eq. 6's class weights
 
 
@@ -90,7 +85,7 @@ class TrainConfig:
     """What to train on and how; the model's own shape lives in its stage's config.
 
     The defaults are the paper's optimiser and schedule. The presets `paper()` and
-    `tiny()` differ in the model size and in stage 2's class weights (Eq. 6): `paper`
+    `tiny()` differ in the model size and in the semantic models' class weights (Eq. 6): `paper`
     uses "semantickitti", the voxel counts of SemanticKITTI's training split that
     the release hard-codes (`losses.SEMANTIC_KITTI_FREQUENCIES`): on that dataset they are
     the training targets' own frequencies, and counting them again would read every label
@@ -99,9 +94,8 @@ class TrainConfig:
     of `synth` and the bundled sample, whose class mix is not KITTI's.
     """
 
-    stage: int = 1  # 1: occupancy network Θ_occ; 2: VoxFormer (images + M_out -> classes)
-    semantic: bool = False  # stage 1: 20 classes from M_in alone with stage 2's loss (the LMSCNet* baseline)
-    preset: str = "tiny"  # model size: "tiny" or "paper" (the stage config's classmethods)
+    model: str = "occupancy"  # what to train, a key of checkpoint.MODELS: occupancy, lmscnet, voxformer-s, voxformer-t
+    preset: str = "tiny"  # model size: a preset classmethod of the model's config ("tiny", "paper", ...)
     dataset: str = "data"  # SemanticKITTI-layout root
     train_sequences: tuple[str, ...] = ("00",)  # sequences to train on
     val_sequences: tuple[str, ...] = ()  # sequences to validate on (none: no validation)
@@ -113,16 +107,15 @@ class TrainConfig:
     grad_clip: float = 35.0  # max gradient norm (the release's value)
     warmup_steps: int = 500  # linear warm-up from lr/3 to lr, then cosine down to lr * min_lr_ratio
     min_lr_ratio: float = 1e-3  # final learning rate as a fraction of lr
-    pos_weight: float | None = None  # stage 1: weight of occupied voxels in the BCE (None: 1)
+    pos_weight: float | None = None  # occupancy: weight of occupied voxels in the BCE (None: 1)
     seed: int = 0  # seeds the model's initialisation, the batch order and dropout
     checkpoint_every: int = 100  # steps between checkpoints
     val_every: int = 500  # steps between validations (also at the end)
     out: str = "checkpoints/run"  # folder of checkpoint.pt and the final model.pt
-    temporal: bool = False  # stage 2: VoxFormer-T (current + 4 earlier images) instead of VoxFormer-S
-    stage1_checkpoint: str | None = None  # stage 2: stage-1 model.pt giving M_out from M_in (or proposals_dir)
-    proposals_dir: str | None = None  # stage 2: root of sequences/XX/proposals/NNNNNN.bin (or stage1_checkpoint)
-    class_weights: str = "semantickitti"  # stage 2: Eq. 6's w_c from "semantickitti" or "dataset" (see above)
-    pretrained: str | None = None  # stage 2, paper preset: local torchvision ResNet-50 weights (.pth)
+    stage1_checkpoint: str | None = None  # VoxFormer: occupancy model.pt giving M_out from M_in (or proposals_dir)
+    proposals_dir: str | None = None  # VoxFormer: root of sequences/XX/proposals/NNNNNN.bin (or stage1_checkpoint)
+    class_weights: str = "semantickitti"  # semantic models: Eq. 6's w_c from "semantickitti" or "dataset" (see above)
+    pretrained: str | None = None  # VoxFormer, paper preset: local torchvision ResNet-50 weights (.pth)
 
     @classmethod
     def paper(cls, **overrides) -> "TrainConfig":
@@ -137,26 +130,23 @@ class TrainConfig:
 
 def check_config(cfg: TrainConfig) -> None:
     """Errors that would otherwise surface late (after the data is prepared), by field."""
-    if cfg.stage not in (1, 2):
-        raise ValueError(f"TrainConfig.stage must be 1 or 2, got {cfg.stage!r}")
-    if cfg.preset not in ("tiny", "paper"):
-        raise ValueError(f"TrainConfig.preset must be 'tiny' or 'paper', got {cfg.preset!r}")
+    if cfg.model not in MODELS:
+        raise ValueError(f"TrainConfig.model must be one of {list(MODELS)}, got {cfg.model!r}")
     if cfg.class_weights not in CLASS_WEIGHTS:
         raise ValueError(f"TrainConfig.class_weights must be one of {CLASS_WEIGHTS}, got {cfg.class_weights!r}")
-    if cfg.stage == 1:
-        extra = [name for name in ("temporal", "stage1_checkpoint", "proposals_dir", "pretrained")
-                 if getattr(cfg, name) not in (None, False)]
+    model_config(cfg.model, cfg.preset, cfg.pretrained)  # the preset exists (and takes `pretrained`)
+    row = MODELS[cfg.model]
+    if row.stage == 1:
+        extra = [name for name in ("stage1_checkpoint", "proposals_dir") if getattr(cfg, name) is not None]
         if extra:
-            raise ValueError(f"TrainConfig: {extra} apply to stage 2 only")
-        if cfg.semantic and cfg.pos_weight is not None:
-            raise ValueError("TrainConfig.pos_weight: the occupancy BCE's weight; a semantic stage 1 trains with stage 2's loss")
+            raise ValueError(f"TrainConfig: {extra} apply to VoxFormer only (model {cfg.model!r} reads M_in)")
+        if row.semantic and cfg.pos_weight is not None:
+            raise ValueError("TrainConfig.pos_weight: the occupancy BCE's weight; LMSCNet* trains with stage 2's loss")
         return
-    if cfg.semantic:
-        raise ValueError("TrainConfig.semantic applies to stage 1 only (stage 2 is semantic anyway)")
+    if cfg.pos_weight is not None:
+        raise ValueError("TrainConfig.pos_weight applies to the occupancy network only")
     if (cfg.stage1_checkpoint is None) == (cfg.proposals_dir is None):
-        raise ValueError("TrainConfig: stage 2 needs exactly one source of M_out, stage1_checkpoint or proposals_dir")
-    if cfg.pretrained is not None and cfg.preset != "paper":
-        raise ValueError("TrainConfig.pretrained: only the paper preset's ResNet-50 loads torchvision weights")
+        raise ValueError("TrainConfig: VoxFormer needs exactly one source of M_out, stage1_checkpoint or proposals_dir")
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -166,140 +156,6 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
     progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
     floor = cfg.lr * cfg.min_lr_ratio
     return floor + (cfg.lr - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
-
-
-# ----------------------------------------------------------------------------------------
-# Processes: one, or a torchrun job
-
-
-@dataclass
-class World:
-    """Where this process stands among the processes of a run (rank 0 of 1 without torchrun)."""
-
-    rank: int = 0  # this process's rank, 0..size-1
-    size: int = 1  # number of processes (world size)
-    device: torch.device = torch.device("cpu")  # where this process computes
-    owns_group: bool = False  # this module started the process group (and ends it)
-
-    @property
-    def main(self) -> bool:
-        """Rank 0: the process that prints and writes checkpoints."""
-        return self.rank == 0
-
-
-def _launched() -> bool:
-    """True inside a torchrun job (or any launch that sets the env:// variables)."""
-    return all(k in os.environ for k in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT"))
-
-
-def _device(device: str | None) -> torch.device:
-    """`device`, or CUDA when available, else the CPU."""
-    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-
-
-def setup_world(device: str | None = None) -> World:
-    """Join the torchrun job this process belongs to, if any.
-
-    Args:
-        device: "cpu", "cuda" or "cuda:N" for a single process; None: CUDA when available.
-            Under torchrun each process takes GPU LOCAL_RANK when CUDA is available
-            (NCCL) and the CPU otherwise, or when `device` is "cpu" (gloo).
-
-    Returns:
-        `World` of this process.
-    """
-    if not _launched() and not tdist.is_initialized():
-        return World(device=_device(device))
-    use_cuda = torch.cuda.is_available() and device != "cpu"
-    owns = not tdist.is_initialized()
-    if owns:
-        tdist.init_process_group("nccl" if use_cuda else "gloo")  # env://, as torchrun sets it
-    if use_cuda:
-        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        torch.cuda.set_device(dev)
-    else:
-        dev = torch.device("cpu")
-    return World(tdist.get_rank(), tdist.get_world_size(), dev, owns)
-
-
-def _sum_over_ranks(array: np.ndarray, world: World) -> np.ndarray:
-    """Elementwise sum of a numpy array over every process (itself in a single process)."""
-    if world.size == 1:
-        return array
-    tensor = torch.from_numpy(np.ascontiguousarray(array)).to(world.device)
-    tdist.all_reduce(tensor)
-    return tensor.cpu().numpy()
-
-
-def _mean_over_ranks(tensor: torch.Tensor, world: World) -> torch.Tensor:
-    """Mean of a tensor over every process."""
-    tensor = tensor.detach().clone()
-    if world.size > 1:
-        tdist.all_reduce(tensor)
-        tensor /= world.size
-    return tensor
-
-
-def _check_replicas(model: torch.nn.Module, world: World) -> None:
-    """Raise when the processes' parameters differ (gradients not synchronised): every rank
-    compares a float64 sum and sum of squares of each parameter with rank 0's."""
-    if world.size == 1:
-        return
-    params = [p.detach().double() for p in model.parameters()]
-    mine = torch.stack([torch.stack([p.sum(), (p * p).sum()]) for p in params])  # (n_params, 2)
-    every = [torch.empty_like(mine) for _ in range(world.size)]
-    tdist.all_gather(every, mine)
-    for rank, theirs in enumerate(every[1:], start=1):
-        if not torch.equal(theirs, every[0]):
-            name = [n for (n, _), a, b in zip(model.named_parameters(), theirs, every[0]) if not torch.equal(a, b)][0]
-            raise RuntimeError(f"DistributedDataParallel: rank {rank}'s parameter {name!r} differs from rank 0's")
-
-
-def _barrier(world: World) -> None:
-    """Wait for every process (after rank 0 writes a file the others may read)."""
-    if world.size > 1:
-        tdist.barrier()
-
-
-def _broadcast_buffers(model: torch.nn.Module, world: World) -> None:
-    """Rank 0's buffers (BatchNorm's running statistics) to every rank, as
-    DistributedDataParallel does before each forward: validation needs them too."""
-    if world.size > 1:
-        for buffer in model.buffers():
-            tdist.broadcast(buffer, 0)
-
-
-def _rng_state(world: World) -> dict:
-    """This process's random-number state (CPU and, on a GPU, CUDA)."""
-    cuda = torch.cuda.get_rng_state(world.device) if world.device.type == "cuda" else None
-    return {"cpu": torch.get_rng_state(), "cuda": cuda}
-
-
-def _gather_rng(world: World) -> list[dict]:
-    """Every rank's random-number state, in rank order."""
-    if world.size == 1:
-        return [_rng_state(world)]
-    states = [None] * world.size
-    tdist.all_gather_object(states, _rng_state(world))
-    return [{k: None if v is None else v.cpu() for k, v in s.items()} for s in states]
-
-
-def _restore_rng(saved: list[dict], world: World, cfg: TrainConfig, step: int) -> None:
-    """Restore this rank's saved random-number state; with another number of processes
-    than the checkpoint's, draw from a fresh seed instead (and say so)."""
-    if len(saved) == world.size:
-        torch.set_rng_state(saved[world.rank]["cpu"])
-        if saved[world.rank]["cuda"] is not None and world.device.type == "cuda":
-            torch.cuda.set_rng_state(saved[world.rank]["cuda"], world.device)
-        return
-    torch.manual_seed(cfg.seed + 1_000_003 * (step + 1) + world.rank)
-    if world.main:
-        print(f"resume: checkpoint of {len(saved)} process(es), now {world.size}: "
-              "the sample order continues exactly, the dropout draws do not")
-
-
-# ----------------------------------------------------------------------------------------
-# Data
 
 
 class EpochSampler(torch.utils.data.Sampler):
@@ -331,122 +187,6 @@ class EpochSampler(torch.utils.data.Sampler):
                 yield i
 
 
-def m_in_of(item: dict) -> np.ndarray:
-    """M_in (Eq. 1): the voxelized pseudo point cloud of an item's depth map, bool (256, 256, 32)."""
-    return geometry.voxelize(geometry.depth_to_lidar(item["depth"], item["P2"], item["Tr"]))
-
-
-class Stage1Frames(Dataset):
-    """Stage-1 pairs (M_in, 1:2 target), computed once per frame and kept in memory.
-
-    M_in is the voxelized pseudo point cloud of the frame's depth map (Eq. 1); the
-    target is the 1:2 train-id grid (`kitti.downsample_target`), 255 ignored.
-    Items: {"m_in": bool (256, 256, 32), "target_1_2": uint8 (128, 128, 16)}, and with
-    `full_target` also "target": uint8 (256, 256, 32), the benchmark grid (2 MB a frame).
-    """
-
-    def __init__(self, root, sequences, depth_dir: str = "depth", progress: bool = True, full_target: bool = False):
-        frames = SemanticKittiSSC(root, sequences, depth_dir=depth_dir, images=False)
-        keys = ("target_1_2", "target") if full_target else ("target_1_2",)
-        self.items = []
-        for i in tqdm(range(len(frames)), desc="preparing frames", unit="frame", disable=not progress):
-            item = frames[i]
-            self.items.append({"m_in": m_in_of(item), **{k: item[k] for k in keys}})
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def __getitem__(self, i: int) -> dict:
-        return self.items[i]
-
-
-def proposals_path(root, sequence, frame: int) -> Path:
-    """ROOT/sequences/XX/proposals/NNNNNN.bin, where `predict_proposals` writes M_out."""
-    return kitti.sequence_dir(root, sequence) / "proposals" / f"{kitti.frame_name(frame)}.bin"
-
-
-def write_proposals(path, m_out) -> None:
-    """Write M_out, bool (or 0/1) array/tensor of shape (128, 128, 16), as packed bits.
-
-    The layout of SemanticKITTI's voxel files (`kitti.write_bin`) on the query grid:
-    128·128·16 bits MSB-first in 32,768 bytes, voxel k = x·128·16 + y·16 + z at
-    (byte[k // 8] >> (7 - k % 8)) & 1. The file is written atomically.
-    """
-    m_out = m_out.detach().cpu().numpy() if isinstance(m_out, torch.Tensor) else np.asarray(m_out)
-    kitti.write_bin(path, m_out, shape=QUERY_GRID)
-
-
-def read_proposals(path) -> np.ndarray:
-    """Read a file of `write_proposals`: bool array (128, 128, 16), indexed [x, y, z]."""
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"{path}: proposals file not found (write them with `voxformer-edu predict --stage 1`)")
-    return kitti.read_bin(path, shape=QUERY_GRID)
-
-
-@torch.no_grad()
-def occupancy_of(stage1: torch.nn.Module, item: dict) -> torch.Tensor:
-    """M_out = Θ_occ(M_in) of one item with a depth map: bool (128, 128, 16) on the CPU."""
-    if stage1.config.classes != 2:
-        raise ValueError("a semantic stage-1 network (the LMSCNet* baseline) predicts classes, not M_out; "
-                         "give the occupancy network")
-    device = next(stage1.parameters()).device
-    m_in = torch.from_numpy(m_in_of(item))[None].to(device)  # (1, 256, 256, 32)
-    return predict_occupancy(stage1(m_in))[0].cpu()  # (128, 128, 16)
-
-
-class Stage2Frames(Dataset):
-    """Stage-2 samples: the images of the frames, calibration, poses, targets and M_out.
-
-    Args:
-        root: dataset root holding `sequences/`.
-        sequences: sequence ids.
-        frame_offsets: frames per item relative to the labelled one (`data.OFFSETS_S`/_T).
-        stage1: a stage-1 network (eval mode); M_out of every frame is computed once here,
-            from the depth maps in `depth_dir`, and kept as packed bits (32 KB a frame).
-        proposals_dir: root of the files of `write_proposals` instead of `stage1`.
-        depth_dir: folder of depth maps under each sequence (with `stage1`).
-        targets: read the ground truth (False for frames without labels).
-        world: the processes sharing out the M_out computation (each its rank::size frames).
-        progress: show a progress bar while computing M_out.
-
-    Items: the `data.SemanticKittiSSC` item ("images" uint8 (T, 370, 1220, 3), "P2",
-    "Tr", "lidar_to_frame" (T, 4, 4), "target", "target_1_2", "sequence", "frame", ...)
-    plus "m_out": bool (128, 128, 16).
-    """
-
-    def __init__(self, root, sequences, frame_offsets=OFFSETS_S, stage1: torch.nn.Module | None = None,
-                 proposals_dir=None, depth_dir: str = "depth", targets: bool = True, world: World | None = None,
-                 progress: bool = True):
-        if (stage1 is None) == (proposals_dir is None):
-            raise ValueError("Stage2Frames: pass exactly one source of M_out, stage1 or proposals_dir")
-        self.frames = SemanticKittiSSC(root, sequences, frame_offsets, depth_dir=None, targets=targets)
-        self.proposals_dir = None if proposals_dir is None else Path(proposals_dir)
-        self.packed = None
-        if stage1 is not None:
-            world = world or World()
-            depth = SemanticKittiSSC(root, sequences, depth_dir=depth_dir, images=False, targets=targets)
-            packed = np.zeros((len(depth), PROPOSAL_BYTES), np.uint8)  # (n, 32768), this rank's rows filled
-            mine = range(world.rank, len(depth), world.size)
-            for i in tqdm(mine, desc="stage 1 -> M_out", unit="frame", disable=not progress):
-                packed[i] = kitti.pack_bits(occupancy_of(stage1, depth[i]).numpy())
-            self.packed = _sum_over_ranks(packed, world)  # every rank's rows, in every rank
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __getitem__(self, i: int) -> dict:
-        item = self.frames[i]
-        if self.packed is not None:
-            item["m_out"] = kitti.unpack_bits(self.packed[i], QUERY_GRID)
-        else:
-            item["m_out"] = read_proposals(proposals_path(self.proposals_dir, item["sequence"], item["frame"]))
-        return item
-
-
-def _has_labels(root, sequence) -> bool:
-    return (kitti.sequence_dir(root, sequence) / "voxels").is_dir()
-
-
 def stage2_class_weights(cfg: TrainConfig, frames: SemanticKittiSSC, key: str, world: World | None = None) -> torch.Tensor:
     """Eq. 6's class weights w_c for `cfg.class_weights` (see `TrainConfig`).
 
@@ -463,7 +203,7 @@ def stage2_class_weights(cfg: TrainConfig, frames: SemanticKittiSSC, key: str, w
         return losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES)
     world = world or World()
     counts = losses.frequencies_from_targets(frames[i][key] for i in range(world.rank, len(frames), world.size))
-    return losses.class_weights(_sum_over_ranks(counts, world))
+    return losses.class_weights(distributed.sum_over_ranks(counts, world))
 
 
 def _class_weights(cfg: TrainConfig, state: dict | None, key: str, world: World, device) -> torch.Tensor:
@@ -474,29 +214,8 @@ def _class_weights(cfg: TrainConfig, state: dict | None, key: str, world: World,
     return stage2_class_weights(cfg, labels, key, world).to(device)
 
 
-# ----------------------------------------------------------------------------------------
-# Models and checkpoints
-
-
-def build_model(cfg: TrainConfig, load_pretrained: bool = True) -> torch.nn.Module:
-    """The network of stage `cfg.stage` at `cfg.preset`, freshly initialised.
-
-    Args:
-        cfg: the run's configuration (`stage`, `preset`, `temporal`, `pretrained`).
-        load_pretrained: load `cfg.pretrained` into the backbone (False when a checkpoint's
-            weights follow anyway, so the file need not exist where the model is rebuilt).
-    """
-    check_config(cfg)
-    if cfg.stage == 1:
-        occupancy = OccupancyConfig.tiny() if cfg.preset == "tiny" else OccupancyConfig.paper()
-        return OccupancyNet(replace(occupancy, classes=kitti.N_CLASSES) if cfg.semantic else occupancy)
-    if cfg.preset == "tiny":
-        return VoxFormer(VoxFormerConfig.tiny(cfg.temporal))
-    return VoxFormer(VoxFormerConfig.paper(cfg.temporal, cfg.pretrained if load_pretrained else None))
-
-
-def target_key(model: VoxFormer) -> str:
-    """The item key of the target on a stage-2 model's output grid."""
+def target_key(model) -> str:
+    """The item key of the target on a model's output grid: "target" (256 x 256 x 32) or "target_1_2"."""
     shape = tuple(model.config.output_shape)
     if shape == kitti.GRID_SHAPE:
         return "target"
@@ -505,218 +224,10 @@ def target_key(model: VoxFormer) -> str:
     raise ValueError(f"no target at the output grid {shape}: train at {kitti.GRID_SHAPE} or at 1:2")
 
 
-def save_checkpoint(path: Path, payload: dict) -> None:
-    """torch.save to a temporary file beside `path`, then rename: never a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path) -> dict:
-    """Load a checkpoint written by `train` (tensors and plain values only)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # a truncated or foreign file: say which
-        raise ValueError(f"{path}: not a readable voxformer_edu checkpoint ({exc})") from None
-
-
-def config_of(state: dict) -> TrainConfig:
-    """The `TrainConfig` stored in a checkpoint (fields it predates take their defaults)."""
-    return TrainConfig(**state["config"])
-
-
-def model_from_state(state: dict, stage: int | None = None, device=None, source="checkpoint") -> torch.nn.Module:
-    """The trained network of a loaded checkpoint, on `device` (default the CPU) in eval mode.
-
-    Args:
-        state: what `load_checkpoint` returned.
-        stage: refuse a checkpoint of the other stage (None: either).
-        device: where the model goes.
-        source: the checkpoint's name for error messages.
-    """
-    cfg = config_of(state)
-    if stage is not None and cfg.stage != stage:
-        raise ValueError(f"{source}: a stage-{cfg.stage} checkpoint, expected stage {stage}")
-    model = build_model(cfg, load_pretrained=False)
-    model.load_state_dict(state["model"])
-    return model.to(device or "cpu").eval()
-
-
-def load_model(path, stage: int | None = None, device=None) -> torch.nn.Module:
-    """The trained network of a checkpoint written by `train`, on `device` (default the
-    CPU) in eval mode: `occupancy.OccupancyNet` (stage 1) or `model.VoxFormer` (stage 2);
-    with `stage`, a checkpoint of the other stage is refused."""
-    return model_from_state(load_checkpoint(path), stage, device, source=str(path))
-
-
-def _scalar_scores(results: dict, keys=("iou", "precision", "recall")) -> dict:
-    """{range: {key: float}}, for checkpoints and printing."""
-    return {f"{r:g}": {k: float(s[k]) for k in keys} for r, s in results.items()}
-
-
 # ----------------------------------------------------------------------------------------
-# Validation
-
-
-def _all_reduce_metrics(scores: metrics.RangeMetrics, world: World) -> metrics.RangeMetrics:
-    """Sum every range's confusion matrix over the processes."""
-    for m in scores.per_range.values():
-        m.confusion[:] = _sum_over_ranks(m.confusion, world)
-    return scores
-
-
-@torch.no_grad()
-def evaluate_stage1(model: torch.nn.Module, dataset: Dataset, batch_size: int = 1, world: World | None = None) -> dict:
-    """Completion scores of M_out and of the raw M_in (at 1:2) against the 1:2 targets,
-    and of M_in on the benchmark grid when the items hold the full target.
-
-    Args:
-        model: the occupancy network (on any device).
-        dataset: `Stage1Frames` (with `full_target` for "m_in_full").
-        batch_size: frames per forward pass.
-        world: the processes sharing out the frames (rank::size each, matrices summed).
-
-    Returns:
-        {"m_out": {range: scores}, "m_in": {range: scores}} with `metrics.RangeMetrics`
-        scores (only the completion ones mean anything: the prediction's class 1 is
-        "occupied"), plus "m_in_full": M_in (256 x 256 x 32) against "target", the
-        raw-depth baseline on the benchmark grid, when the items hold it.
-    """
-    world = world or World()
-    device = next(model.parameters()).device
-    was_training = model.training
-    model.eval()
-    scores = {"m_out": metrics.RangeMetrics(), "m_in": metrics.RangeMetrics()}
-    if len(dataset) and "target" in dataset[0]:
-        scores["m_in_full"] = metrics.RangeMetrics()
-    mine = list(range(world.rank, len(dataset), world.size))
-    for start in range(0, len(mine), batch_size):
-        batch = default_collate([dataset[i] for i in mine[start:start + batch_size]])
-        m_out = predict_occupancy(model(batch["m_in"].to(device))).cpu()
-        scores["m_out"].add_batch(m_out.to(torch.uint8), batch["target_1_2"])
-        scores["m_in"].add_batch(geometry.downsample_occupancy(batch["m_in"]).to(torch.uint8), batch["target_1_2"])
-        if "m_in_full" in scores:
-            scores["m_in_full"].add_batch(batch["m_in"].to(torch.uint8), batch["target"])
-    model.train(was_training)
-    return {name: _all_reduce_metrics(s, world).compute() for name, s in scores.items()}
-
-
-@torch.no_grad()
-def predict_batch(model: torch.nn.Module, batch: dict) -> torch.Tensor:
-    """Train ids on the benchmark grid of a semantic model, for a collated batch.
-
-    Args:
-        model: `model.VoxFormer` (reads "images", "P2", "Tr", "lidar_to_frame", "m_out"),
-            or a semantic `occupancy.OccupancyNet`, the LMSCNet* baseline (reads "m_in").
-        batch: collated items of `Stage2Frames` or `Stage1Frames`.
-
-    Returns:
-        int64 Tensor of shape (B, 256, 256, 32) giving the argmax class 0..19 of every
-        voxel, nearest-upsampled from a coarser output grid, on the model's device.
-    """
-    if isinstance(model, VoxFormer):
-        return model.predict(batch["images"], batch["P2"], batch["Tr"], batch["lidar_to_frame"], batch["m_out"])
-    if not isinstance(model, OccupancyNet) or model.config.classes != kitti.N_CLASSES:
-        raise ValueError("predict_batch: needs VoxFormer or a semantic (20-class) OccupancyNet")
-    m_in = batch["m_in"].to(next(model.parameters()).device)  # (B, 256, 256, 32)
-    return upsample_to_benchmark(model(m_in).argmax(1))  # (B, 256, 256, 32)
-
-
-@torch.no_grad()
-def evaluate_ssc(model: torch.nn.Module, dataset: Dataset, world: World | None = None, progress: bool = False) -> dict:
-    """The benchmark's scores of a semantic model on the 256 x 256 x 32 grid.
-
-    Predictions are `predict_batch` (nearest-upsampled to the benchmark grid for a
-    coarser output) in eval mode, against the full target, accumulated over the frames.
-
-    Args:
-        model: `model.VoxFormer`, or the LMSCNet* baseline (on any device).
-        dataset: `Stage2Frames` (VoxFormer) or `Stage1Frames(full_target=True)`, with targets.
-        world: the processes sharing out the frames (rank::size each, matrices summed).
-        progress: show a progress bar.
-
-    Returns:
-        {range_m: `metrics.SSCMetrics.compute()` dict} for 12.8, 25.6 and 51.2 m.
-    """
-    world = world or World()
-    was_training = model.training
-    model.eval()
-    scores = metrics.RangeMetrics()
-    for i in tqdm(range(world.rank, len(dataset), world.size), desc="validation", unit="frame", disable=not progress):
-        batch = default_collate([dataset[i]])
-        scores.add_batch(predict_batch(model, batch).cpu(), batch["target"])
-    model.train(was_training)
-    return _all_reduce_metrics(scores, world).compute()
-
-
-def evaluate_checkpoint(checkpoint, dataset, sequences, stage1_checkpoint=None, depth_dir: str = "depth",
-                        device: str | None = None, progress: bool = False) -> dict:
-    """The benchmark's scores of a trained semantic model on labelled sequences.
-
-    Args:
-        checkpoint: a stage-2 checkpoint (VoxFormer) or a semantic stage-1 one (LMSCNet*).
-        dataset: dataset root with the sequences' images, depth maps and voxels/.
-        sequences: sequence ids.
-        stage1_checkpoint: VoxFormer's M_out source; None: the stage-1 checkpoint it was
-            trained with (its `stage1_checkpoint`; a training on proposal files needs this).
-        depth_dir: folder of depth maps under each sequence.
-        device: where the models run (None: CUDA when available).
-        progress: show progress bars.
-
-    Returns:
-        {range_m: `metrics.SSCMetrics.compute()` dict} for 12.8, 25.6 and 51.2 m.
-    """
-    device = _device(device)
-    state = load_checkpoint(checkpoint)
-    cfg = config_of(state)
-    if cfg.stage == 1:
-        if not cfg.semantic:
-            raise ValueError(f"{checkpoint}: an occupancy network; score it with `evaluate_stage1`")
-        frames = Stage1Frames(dataset, sequences, depth_dir, progress, full_target=True)
-        return evaluate_ssc(model_from_state(state, 1, device), frames, progress=progress)
-    model = model_from_state(state, 2, device, source=str(checkpoint))
-    stage1_checkpoint = stage1_checkpoint or cfg.stage1_checkpoint
-    if stage1_checkpoint is None:
-        raise ValueError(f"{checkpoint}: trained on proposal files; pass the stage-1 checkpoint that gives M_out")
-    stage1 = load_model(stage1_checkpoint, 1, device)
-    frames = Stage2Frames(dataset, sequences, model.config.frame_offsets, stage1, depth_dir=depth_dir, progress=progress)
-    return evaluate_ssc(model, frames, progress=progress)
-
-
-# ----------------------------------------------------------------------------------------
-# Losses
-
-
-def stage2_loss(logits: torch.Tensor, target: torch.Tensor, class_weights: torch.Tensor) -> dict[str, torch.Tensor]:
-    """The release's stage-2 loss: ce_ssc + sem_scal + geo_scal (weights 1).
-
-    Args:
-        logits: Tensor of shape (B, 20, X, Y, Z) giving the model's class scores.
-        target: integer Tensor of shape (B, X, Y, Z) giving train ids, 255 ignored.
-        class_weights: Tensor of shape (20,) giving Eq. 6's w_c.
-
-    Returns:
-        {"loss": the sum, "ce_ssc", "sem_scal", "geo_scal": its terms}, scalar tensors.
-    """
-    parts = {
-        "ce_ssc": losses.ce_ssc_loss(logits, target, class_weights),
-        "sem_scal": losses.sem_scal_loss(logits, target),
-        "geo_scal": losses.geo_scal_loss(logits, target),
-    }
-    return {"loss": sum(parts.values()), **parts}
-
-
-# ----------------------------------------------------------------------------------------
-# The loop
-
-
 def train(cfg: TrainConfig, resume: bool = False, stop_at: int | None = None, progress: bool = True,
           device: str | None = None, workers: int = 0) -> dict:
-    """Train stage `cfg.stage`; return the last checkpoint's contents.
+    """Train `cfg.model`; return the last checkpoint's training state and "model", its state dict.
 
     Under torchrun every process calls this (see the module docstring); each returns its
     own replica's state, identical on every rank.
@@ -734,7 +245,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: int | None = None, pr
             process); they change nothing in the result.
     """
     check_config(cfg)
-    world = setup_world(device)
+    world = distributed.setup_world(device)
     try:
         return _train(cfg, world, resume, stop_at, progress and world.main, workers)
     finally:
@@ -743,11 +254,11 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: int | None = None, pr
 
 
 def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, progress: bool, workers: int) -> dict:
-    out, device = Path(cfg.out), world.device
+    out, device, row = Path(cfg.out), world.device, MODELS[cfg.model]
 
     # 1. The model (the same initialisation on every rank) and its optimiser.
     torch.manual_seed(cfg.seed)
-    net = build_model(cfg).to(device)
+    net = build_model(cfg.model, model_config(cfg.model, cfg.preset, cfg.pretrained)).to(device)
     if world.rank > 0:  # rank 0 keeps a single process's stream; the others draw their own dropout
         torch.manual_seed(cfg.seed + 1_000_003 * world.rank)
     optimizer = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=cfg.lr,
@@ -755,10 +266,9 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
     step, samples, history, state = 0, 0, [], None  # samples: position in the global sample order
     if resume:
         state = load_checkpoint(out / "checkpoint.pt")
-        if "samples" not in state:
-            raise ValueError(f"{out / 'checkpoint.pt'}: written by an older trainer without the sample position; "
-                             "start the run again")
-        saved = asdict(config_of(state))
+        if "train_config" not in state or "optimizer" not in state:
+            raise ValueError(f"{out / 'checkpoint.pt'}: a finished model without training state; nothing to resume")
+        saved = asdict(TrainConfig(**state["train_config"]))
         if saved != asdict(cfg):
             changed = sorted(k for k in saved if saved[k] != asdict(cfg)[k])
             raise ValueError(f"{out / 'checkpoint.pt'}: saved with a different config ({changed}); resume needs the same")
@@ -766,27 +276,24 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
         optimizer.load_state_dict(state["optimizer"])
         step, samples, history = state["step"], state["samples"], list(state["history"])
 
-    # 2. The data: M_in and targets (stage 1); images, M_out and targets (stage 2).
-    if cfg.stage == 1:
-        train_set = Stage1Frames(cfg.dataset, cfg.train_sequences, cfg.depth_dir, progress)
-        val_set = None
-        if cfg.val_sequences:
-            val_set = Stage1Frames(cfg.dataset, cfg.val_sequences, cfg.depth_dir, progress, full_target=cfg.semantic)
-        key, weights = "target_1_2", None
-        if cfg.semantic:
-            weights = _class_weights(cfg, state, key, world, device)
+    # 2. The data: M_in and targets (stage-1 models); images, M_out and targets (VoxFormer).
+    if row.stage == 1:
+        def frames(sequences, full_target=False):
+            return Stage1Frames(cfg.dataset, sequences, cfg.depth_dir, progress, full_target=full_target)
+
+        train_set = frames(cfg.train_sequences)
+        val_set = frames(cfg.val_sequences, full_target=row.semantic) if cfg.val_sequences else None
     else:
-        stage1 = load_model(cfg.stage1_checkpoint, 1, device) if cfg.stage1_checkpoint else None
-        offsets = net.config.frame_offsets
+        stage1 = load_model(cfg.stage1_checkpoint, device, kind="occupancy") if cfg.stage1_checkpoint else None
 
         def frames(sequences):
-            return Stage2Frames(cfg.dataset, sequences, offsets, stage1, cfg.proposals_dir, cfg.depth_dir,
-                                world=world, progress=progress)
+            return Stage2Frames(cfg.dataset, sequences, net.config.frame_offsets, stage1, cfg.proposals_dir,
+                                cfg.depth_dir, world=world, progress=progress)
 
         train_set = frames(cfg.train_sequences)
         val_set = frames(cfg.val_sequences) if cfg.val_sequences else None
-        key = target_key(net)
-        weights = _class_weights(cfg, state, key, world, device)
+    key = target_key(net)
+    weights = _class_weights(cfg, state, key, world, device) if row.semantic else None
     if len(train_set) == 0:
         raise ValueError(f"{cfg.dataset}: no labelled frames in sequences {cfg.train_sequences}")
     sampler = EpochSampler(len(train_set), cfg.seed, start=samples, rank=world.rank, world_size=world.size)
@@ -794,25 +301,24 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
                                          num_workers=workers, pin_memory=device.type == "cuda")
     batches = iter(loader)  # draws the loader's base seed from torch's generator: before the restore below
     if state is not None:
-        _restore_rng(state["rng"], world, cfg, step)
+        distributed.restore_rng(state["rng"], world, cfg.seed, step)
 
     # 3. DistributedDataParallel averages the gradients of the ranks in backward.
     model = net
     if world.size > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
 
-    def checkpoint() -> dict:
-        _check_replicas(net, world)
-        payload = {"config": asdict(cfg), "model": net.state_dict(), "optimizer": optimizer.state_dict(),
-                   "rng": _gather_rng(world), "world_size": world.size, "step": step, "samples": samples,
-                   "history": history}
+    def training_state() -> dict:
+        distributed.check_replicas(net, world)
+        state = {"train_config": asdict(cfg), "optimizer": optimizer.state_dict(), "rng": distributed.gather_rng(world),
+                 "world_size": world.size, "step": step, "samples": samples, "history": history}
         if weights is not None:
-            payload["class_weights"] = weights.cpu()
-        return payload
+            state["class_weights"] = weights.cpu()
+        return state
 
     # 4. The loop.
     model.train()
-    bar = tqdm(total=cfg.steps, initial=step, desc=f"stage {cfg.stage}", unit="step", disable=not progress)
+    bar = tqdm(total=cfg.steps, initial=step, desc=cfg.model, unit="step", disable=not progress)
     t0, start = time.perf_counter(), step
     last = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
     payload = None
@@ -821,155 +327,45 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, cfg)
         target = batch[key].to(device, non_blocking=True)
-        if cfg.stage == 1:
+        if row.stage == 1:
             logits = model(batch["m_in"].to(device, non_blocking=True))
-            if cfg.semantic:
-                parts = stage2_loss(logits, target, weights)
-            else:
-                parts = {"loss": losses.occupancy_bce_loss(logits, target, pos_weight=cfg.pos_weight)}
         else:
-            logits = model(batch["images"].to(device, non_blocking=True), batch["P2"], batch["Tr"],
-                           batch["lidar_to_frame"], batch["m_out"].to(device, non_blocking=True))
-            parts = stage2_loss(logits, target, weights)
+            logits = model(batch["images"].to(device, non_blocking=True), camera_of(batch),
+                           batch["m_out"].to(device, non_blocking=True))
+        if row.semantic:
+            parts = losses.ssc_loss(logits, target, weights)
+        else:
+            parts = {"loss": losses.occupancy_bce_loss(logits, target, pos_weight=cfg.pos_weight)}
         optimizer.zero_grad(set_to_none=True)
         parts["loss"].backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
         optimizer.step()
         step, samples = step + 1, samples + cfg.batch_size * world.size
-        logged = _mean_over_ranks(torch.stack(list(parts.values())), world).tolist()  # the step's loss, all ranks
+        logged = distributed.mean_over_ranks(torch.stack(list(parts.values())), world).tolist()  # the step's loss, all ranks
         history.append({"step": step, **dict(zip(parts, logged))})
         bar.update(1)
         rate = cfg.batch_size * world.size * (step - start) / (time.perf_counter() - t0)
         bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", samples_per_s=f"{rate:.2f}")
         if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
-            _broadcast_buffers(net, world)
-            if cfg.stage == 1 and not cfg.semantic:
-                scores = _scalar_scores(evaluate_stage1(net, val_set, world=world)["m_out"])
+            distributed.broadcast_buffers(net, world)
+            if row.semantic:
+                scores = scalar_scores(evaluate_ssc(net, val_set, world=world), ("iou", "precision", "recall", "miou"))
             else:
-                scores = _scalar_scores(evaluate_ssc(net, val_set, world=world), ("iou", "precision", "recall", "miou"))
+                scores = scalar_scores(evaluate_stage1(net, val_set, world=world)["m_out"])
             history.append({"step": step, "val": scores})
             line = ", ".join(f"{r} m {100 * s['iou']:.2f}" for r, s in scores.items())
-            if cfg.stage == 2 or cfg.semantic:
+            if row.semantic:
                 line += f"; mIoU {100 * scores['51.2']['miou']:.2f}"
             if world.main:
                 bar.write(f"step {step}: val IoU {line}")
         if step % cfg.checkpoint_every == 0 or step == last:
-            payload = checkpoint()
+            payload = training_state()
             if world.main:
-                save_checkpoint(out / "checkpoint.pt", payload)
-            _barrier(world)  # no rank goes on before the file is there
+                save_checkpoint(out / "checkpoint.pt", net, **payload)
+            distributed.barrier(world)  # no rank goes on before the file is there
     bar.close()
-    final = payload if payload is not None and payload["step"] == step else checkpoint()
+    final = payload if payload is not None and payload["step"] == step else training_state()
     if step == cfg.steps and world.main:  # the finished model, without optimiser state
-        save_checkpoint(out / "model.pt", {k: final[k] for k in ("config", "model", "step", "history")})
-    _barrier(world)
-    return final
-
-
-# ----------------------------------------------------------------------------------------
-# Export: stage 1's proposals, stage 2's predictions
-
-
-@torch.no_grad()
-def predict_proposals(checkpoint, dataset, sequences, out, depth_dir: str = "depth", device: str | None = None,
-                      progress: bool = True) -> list[Path]:
-    """Write stage 1's M_out of every frame: OUT/sequences/XX/proposals/NNNNNN.bin.
-
-    Frames are the labelled ones of a sequence with a voxels/ folder, else every 5th
-    image. The files (`write_proposals`) are what `TrainConfig.proposals_dir` and
-    `predict_labels(proposals_dir=...)` read, so stage 1 runs once per frame.
-
-    Args:
-        checkpoint: a stage-1 checkpoint (model.pt or checkpoint.pt).
-        dataset: dataset root with sequences/XX/ depth maps and calib.txt.
-        sequences: sequence ids.
-        out: root to write under (may be the dataset root).
-        depth_dir: folder of depth maps under each sequence.
-        device: where stage 1 runs (None: CUDA when available).
-        progress: show a progress bar.
-
-    Returns:
-        The paths written, in order.
-    """
-    stage1 = load_model(checkpoint, 1, _device(device))
-    written = []
-    for item in _depth_items(dataset, sequences, depth_dir, "stage 1", progress):
-        path = proposals_path(out, item["sequence"], item["frame"])
-        write_proposals(path, occupancy_of(stage1, item))
-        written.append(path)
-    return written
-
-
-def _depth_items(dataset, sequences, depth_dir: str, desc: str, progress: bool):
-    """Items with depth maps (no images) of `predict_*`'s frames, sequence by sequence: the
-    labelled ones of a sequence with a voxels/ folder, else every 5th."""
-    for sequence in sequences:
-        frames = SemanticKittiSSC(dataset, [sequence], depth_dir=depth_dir, images=False,
-                                  targets=_has_labels(dataset, sequence))
-        for i in tqdm(range(len(frames)), desc=f"{desc}, sequence {sequence}", unit="frame", disable=not progress):
-            yield frames[i]
-
-
-@torch.no_grad()
-def predict_labels(checkpoint, dataset, sequences, out, stage1_checkpoint=None, proposals_dir=None,
-                   depth_dir: str = "depth", device: str | None = None, progress: bool = True) -> list[Path]:
-    """Write stage 2's predictions in the benchmark's submission format:
-    OUT/sequences/XX/predictions/NNNNNN.label, raw ids of `VoxFormer.predict`'s
-    256 x 256 x 32 train ids (`kitti.train_to_raw`, `kitti.write_label`); for a semantic
-    stage-1 checkpoint (the LMSCNet* baseline), those of `predict_batch` on M_in.
-
-    Frames are the labelled ones of a sequence with a voxels/ folder, else every 5th
-    image. `voxformer-edu evaluate --predictions OUT` scores them.
-
-    Args:
-        checkpoint: a stage-2 checkpoint, or a semantic stage-1 one.
-        dataset: dataset root with sequences/XX/ images, calib.txt and poses.txt.
-        sequences: sequence ids.
-        out: root to write under (may be the dataset root).
-        stage1_checkpoint: stage-1 model giving M_out from the depth maps, or
-        proposals_dir: root of `predict_proposals`' files; with neither, the source the
-            stage-2 checkpoint was trained with.
-        depth_dir: folder of depth maps under each sequence (with stage1_checkpoint).
-        device: where the models run (None: CUDA when available).
-        progress: show a progress bar.
-
-    Returns:
-        The paths written, in order.
-    """
-    device = _device(device)
-    state = load_checkpoint(checkpoint)
-    cfg = config_of(state)
-    if cfg.stage == 1 and cfg.semantic:  # the LMSCNet* baseline: from the depth maps alone
-        if stage1_checkpoint is not None or proposals_dir is not None:
-            raise ValueError(f"{checkpoint}: the semantic stage-1 baseline reads the depth maps, not M_out")
-        return _predict_labels_from_depth(model_from_state(state, 1, device), dataset, sequences, out, depth_dir, progress)
-    model = model_from_state(state, 2, device, source=str(checkpoint))
-    if stage1_checkpoint is None and proposals_dir is None:
-        stage1_checkpoint, proposals_dir = cfg.stage1_checkpoint, cfg.proposals_dir
-    if stage1_checkpoint is not None and proposals_dir is not None:
-        raise ValueError("predict_labels: pass stage1_checkpoint or proposals_dir, not both")
-    stage1 = None if stage1_checkpoint is None else load_model(stage1_checkpoint, 1, device)
-    written = []
-    for sequence in sequences:
-        frames = Stage2Frames(dataset, [sequence], model.config.frame_offsets, stage1, proposals_dir, depth_dir,
-                              targets=_has_labels(dataset, sequence), progress=progress)
-        for i in tqdm(range(len(frames)), desc=f"stage 2, sequence {sequence}", unit="frame", disable=not progress):
-            written.append(_write_prediction(out, model, default_collate([frames[i]])))
-    return written
-
-
-def _predict_labels_from_depth(model, dataset, sequences, out, depth_dir, progress) -> list[Path]:
-    """`predict_labels` of the semantic stage-1 baseline: M_in of every frame's depth map."""
-    written = []
-    for item in _depth_items(dataset, sequences, depth_dir, "LMSCNet*", progress):
-        batch = {"m_in": torch.from_numpy(m_in_of(item))[None], "sequence": [item["sequence"]], "frame": [item["frame"]]}
-        written.append(_write_prediction(out, model, batch))
-    return written
-
-
-def _write_prediction(out, model, batch) -> Path:
-    """OUT/sequences/XX/predictions/NNNNNN.label of a one-item batch, raw ids."""
-    labels = predict_batch(model, batch)[0].cpu().numpy()  # (256, 256, 32) train ids
-    path = kitti.sequence_dir(out, batch["sequence"][0]) / "predictions" / f"{kitti.frame_name(batch['frame'][0])}.label"
-    kitti.write_label(path, kitti.train_to_raw(labels, str(path)))
-    return path
+        save_checkpoint(out / "model.pt", net, **{k: final[k] for k in ("train_config", "step", "history")})
+    distributed.barrier(world)
+    return {"model": net.state_dict(), **final}

@@ -20,104 +20,15 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Patch
 
-from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, GRID_SHAPE, IGNORE, N_CLASSES, VOX_ORIGIN, VOXEL_SIZE
+from voxformer_edu.grid import VoxelGrid
+from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES
+from voxformer_edu.voxels import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, drawn_voxels, grid_of, occupied_voxels
 
-IGNORED_COLOR = (200, 200, 200)  # RGB of voxels labelled 255 (light grey)
-OCCUPIED_COLOR = (90, 90, 90)  # RGB of occupied voxels of a bool grid, which carry no class
 BACKGROUND_COLOR = (255, 255, 255)  # RGB of columns with nothing occupied
-ERROR_COLORS = {"false_positive": (230, 30, 30), "false_negative": (30, 90, 230),
-                "wrong_class": (240, 160, 0)}  # RGB of `metrics.voxel_errors`' kinds
-
 # Colour of every uint8 label value: train ids 0..19 and 255 (ignored); 20..254 never occur.
 _PALETTE = np.zeros((256, 3), dtype=np.uint8)
 _PALETTE[:N_CLASSES] = CLASS_COLORS
 _PALETTE[IGNORE] = IGNORED_COLOR
-
-
-def check_voxel_grid(grid, name: str = "labels") -> np.ndarray:
-    """Check that `grid` is a voxel grid of train ids or booleans and return it as numpy.
-
-    Args:
-        grid: array of shape (X, Y, Z) giving train ids (0..19 or 255) or booleans.
-        name: argument name used in the error messages.
-
-    Returns:
-        the grid as a numpy array (bool, or the integer dtype it came with).
-
-    Raises:
-        ValueError: the grid is not 3-D, not integer or bool, or holds ids outside 0..19 and 255.
-    """
-    grid = np.asarray(grid)
-    if grid.ndim != 3:
-        raise ValueError(f"{name} must be a voxel grid of shape (X, Y, Z), got an array of shape {grid.shape}")
-    if grid.dtype != bool and not np.issubdtype(grid.dtype, np.integer):
-        raise ValueError(f"{name} must hold train ids (integers) or booleans, got dtype {grid.dtype}")
-    if grid.dtype != bool:
-        bad = ((grid < 0) | (grid >= N_CLASSES)) & (grid != IGNORE)
-        if bad.any():
-            raise ValueError(
-                f"{name} holds values {np.unique(grid[bad])[:10].tolist()} that are neither train ids 0..19 "
-                f"nor {IGNORE} (ignored); raw SemanticKITTI ids must go through kitti.completion_target first"
-            )
-    return grid
-
-
-def grid_voxel_size(shape) -> float:
-    """Voxel edge (metres) of a grid of `shape` that spans the SSC volume.
-
-    Args:
-        shape: (X, Y, Z) voxel counts proportional to (256, 256, 32).
-
-    Returns:
-        the edge length in metres: 0.2 for 256 x 256 x 32, 0.4 for 128 x 128 x 16.
-
-    Raises:
-        ValueError: the shape is not a scaled copy of the SSC grid (pass `voxel_size` then).
-    """
-    X, Y, Z = shape
-    size = GRID_SHAPE[0] * VOXEL_SIZE / X
-    volume = np.array(GRID_SHAPE) * VOXEL_SIZE  # (3,) metres: 51.2, 51.2, 6.4
-    if not np.allclose(np.array((X, Y, Z)) * size, volume):
-        raise ValueError(
-            f"a grid of shape {tuple(shape)} is not proportioned like {GRID_SHAPE}, so its voxel size "
-            f"cannot be inferred from the SSC volume ({' x '.join(f'{v:g}' for v in volume)} m); "
-            "pass voxel_size explicitly"
-        )
-    return size
-
-
-def _drawn(grid: np.ndarray, hide_ignored: bool) -> np.ndarray:
-    """Bool mask of the voxels a view draws: occupied ones, or non-empty ids (255 unless hidden)."""
-    if grid.dtype == bool:
-        return grid
-    drawn = grid != 0
-    if hide_ignored:
-        drawn &= grid != IGNORE
-    return drawn
-
-
-def occupied_voxels(grid, voxel_size=None, origin=VOX_ORIGIN, hide_ignored: bool = False):
-    """Centres and labels of the drawn voxels of a grid, in memory (x-major) order.
-
-    Args:
-        grid: array of shape (X, Y, Z) giving train ids (0 empty, 255 ignored) or booleans.
-        voxel_size: voxel edge in metres; None infers it with `grid_voxel_size`.
-        origin: (3,) outer corner of voxel (0, 0, 0) in the LiDAR frame, metres.
-        hide_ignored: leave out voxels labelled 255 (they are kept otherwise).
-
-    Returns:
-        centres: float32 array of shape (N, 3) giving voxel centres in the LiDAR frame
-            (metres): origin + (index + 0.5) * voxel_size, as in `geometry.voxel_centers`.
-        labels: uint8 array of shape (N,) giving their train ids (1..19 or 255), or None
-            for a bool grid.
-    """
-    grid = check_voxel_grid(grid, "grid")
-    size = grid_voxel_size(grid.shape) if voxel_size is None else float(voxel_size)
-    drawn = _drawn(grid, hide_ignored)
-    idx = np.argwhere(drawn)  # (N, 3)
-    centres = (np.asarray(origin, dtype=np.float64) + (idx + 0.5) * size).astype(np.float32)
-    labels = None if grid.dtype == bool else grid[drawn].astype(np.uint8)
-    return centres, labels
 
 
 def _axes(ax, projection=None):
@@ -203,7 +114,7 @@ def _first_drawn_colour(grid, axis: int, from_end: bool, hide_ignored: bool, bac
     Returns an array of the grid's shape without `axis`, plus a trailing 3; `background`
     where no voxel along the axis is drawn.
     """
-    drawn = _drawn(grid, hide_ignored)
+    drawn = drawn_voxels(grid, hide_ignored)
     if from_end:
         drawn = np.flip(drawn, axis)
     hit = drawn.any(axis)
@@ -279,7 +190,7 @@ def side_image(labels, hide_ignored: bool = False, background=BACKGROUND_COLOR) 
     return np.ascontiguousarray(side.transpose(1, 0, 2)[::-1])  # (Z, X, 3): rows z descending
 
 
-def bev(labels, ax=None, hide_ignored: bool = False, voxel_size=None, origin=VOX_ORIGIN, title: str | None = None):
+def bev(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | None = None, title: str | None = None):
     """Draw `bev_image` with axis ticks in metres and a marker at the ego car.
 
     x (forward) points up the figure and y (left) points left; the ego car (the LiDAR
@@ -290,8 +201,7 @@ def bev(labels, ax=None, hide_ignored: bool = False, voxel_size=None, origin=VOX
             or booleans (occupied).
         ax: Axes to draw on; None makes a new figure.
         hide_ignored: treat 255 as empty (otherwise drawn light grey).
-        voxel_size: voxel edge in metres; None infers it from the shape (0.2 for 256^2 x 32).
-        origin: (3,) outer corner of voxel (0, 0, 0) in the LiDAR frame, metres.
+        voxels: the `grid.VoxelGrid` of `labels`; None: the SSC volume at its shape.
         title: optional title.
 
     Returns:
@@ -299,8 +209,8 @@ def bev(labels, ax=None, hide_ignored: bool = False, voxel_size=None, origin=VOX
     """
     image = bev_image(labels, hide_ignored)
     X, Y = image.shape[:2]
-    size = grid_voxel_size(np.shape(labels)) if voxel_size is None else float(voxel_size)
-    x0, y0 = origin[0], origin[1]
+    voxels = grid_of(np.shape(labels)) if voxels is None else voxels
+    size, (x0, y0, _) = voxels.voxel_size, voxels.origin
     ax = _axes(ax)
     # extent = (left, right, bottom, top): +y on the left, +x at the top.
     ax.imshow(image, extent=(y0 + Y * size, y0, x0, x0 + X * size), interpolation="nearest")
@@ -312,7 +222,7 @@ def bev(labels, ax=None, hide_ignored: bool = False, voxel_size=None, origin=VOX
     return ax
 
 
-def side_view(labels, ax=None, hide_ignored: bool = False, voxel_size=None, origin=VOX_ORIGIN, title: str | None = None):
+def side_view(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | None = None, title: str | None = None):
     """Draw `side_image` (x to the right, z up) with axis ticks in metres.
 
     Args:
@@ -320,8 +230,7 @@ def side_view(labels, ax=None, hide_ignored: bool = False, voxel_size=None, orig
             or booleans (occupied).
         ax: Axes to draw on; None makes a new figure.
         hide_ignored: treat 255 as empty (otherwise drawn light grey).
-        voxel_size: voxel edge in metres; None infers it from the shape.
-        origin: (3,) outer corner of voxel (0, 0, 0) in the LiDAR frame, metres.
+        voxels: the `grid.VoxelGrid` of `labels`; None: the SSC volume at its shape.
         title: optional title.
 
     Returns:
@@ -329,8 +238,8 @@ def side_view(labels, ax=None, hide_ignored: bool = False, voxel_size=None, orig
     """
     image = side_image(labels, hide_ignored)
     Z, X = image.shape[:2]
-    size = grid_voxel_size(np.shape(labels)) if voxel_size is None else float(voxel_size)
-    x0, z0 = origin[0], origin[2]
+    voxels = grid_of(np.shape(labels)) if voxels is None else voxels
+    size, (x0, _, z0) = voxels.voxel_size, voxels.origin
     ax = _axes(ax)
     ax.imshow(image, extent=(x0, x0 + X * size, z0, z0 + Z * size), interpolation="nearest")
     ax.set_xlabel("x (m, forward)")
@@ -340,8 +249,8 @@ def side_view(labels, ax=None, hide_ignored: bool = False, voxel_size=None, orig
     return ax
 
 
-def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = False, voxel_size=None,
-              origin=VOX_ORIGIN, title: str | None = None):
+def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = False, voxels: VoxelGrid | None = None,
+              title: str | None = None):
     """3D scatter of the drawn voxels' centres in class colours, light enough for a notebook.
 
     When more than `max_voxels` voxels are drawn, an evenly spaced subset of them (in
@@ -353,8 +262,7 @@ def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = Fal
         ax: 3D Axes (projection="3d") to draw on; None makes a new figure.
         max_voxels: the most points drawn (>= 1).
         hide_ignored: leave out voxels labelled 255 (otherwise drawn light grey).
-        voxel_size: voxel edge in metres; None infers it from the shape.
-        origin: (3,) outer corner of voxel (0, 0, 0) in the LiDAR frame, metres.
+        voxels: the `grid.VoxelGrid` of `labels`; None: the SSC volume at its shape.
         title: optional title.
 
     Returns:
@@ -365,8 +273,8 @@ def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = Fal
     if ax is not None and ax.name != "3d":
         raise ValueError("voxels_3d needs a 3D Axes: make it with projection='3d'")
     grid = check_voxel_grid(labels)
-    size = grid_voxel_size(grid.shape) if voxel_size is None else float(voxel_size)
-    centres, ids = occupied_voxels(grid, size, origin, hide_ignored)
+    voxels = grid_of(grid.shape) if voxels is None else voxels
+    centres, ids = occupied_voxels(grid, voxels, hide_ignored)
     if len(centres) > max_voxels:
         keep = np.linspace(0, len(centres) - 1, max_voxels).round().astype(np.int64)
         centres = centres[keep]
@@ -374,7 +282,7 @@ def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = Fal
     rgb = np.broadcast_to(np.array(OCCUPIED_COLOR), centres.shape) if ids is None else _PALETTE[ids]
     ax = _axes(ax, projection="3d")
     ax.scatter(centres[:, 0], centres[:, 1], centres[:, 2], c=rgb / 255.0, s=2, marker="s", depthshade=False)
-    span = np.array(grid.shape) * size
+    span, origin = np.array(voxels.extent), voxels.origin
     ax.set_xlim(origin[0], origin[0] + span[0])
     ax.set_ylim(origin[1], origin[1] + span[1])
     ax.set_zlim(origin[2], origin[2] + span[2])

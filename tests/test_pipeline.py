@@ -1,0 +1,91 @@
+"""The public pipeline (DESIGN §4): load_model, m_out and predict_frame on the bundled
+sample, against the same steps taken by hand."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from voxformer_edu import geometry, kitti, pipeline
+from voxformer_edu.geometry import Camera
+from voxformer_edu.model import VoxFormer
+from voxformer_edu.occupancy import OccupancyNet, predict_occupancy
+
+REPO = Path(__file__).resolve().parent.parent
+SAMPLE = REPO / "data_samples"
+STAGE1 = REPO / "checkpoints" / "stage1_tiny" / "model.pt"
+LMSCNET = REPO / "checkpoints" / "lmscnet_paper" / "model.pt"
+VOXFORMER_S = REPO / "checkpoints" / "voxformer_s_tiny" / "model.pt"
+
+
+@pytest.fixture(scope="module")
+def frame():
+    """Frame 0 of the sample as an outside tool holds it: full-size image, depth, calibration."""
+    calib = kitti.read_calib(kitti.sequence_dir(SAMPLE, "00") / "calib.txt")
+    image = kitti.read_image(kitti.frame_path(SAMPLE, "00", kitti.IMAGES_LEFT, 0, ".png"), crop=False)
+    depth = kitti.read_depth(kitti.frame_path(SAMPLE, "00", kitti.DEPTH, 0, ".npy"), crop=False)
+    return image, depth, calib
+
+
+def test_load_model_rebuilds_every_committed_model_from_its_file():
+    kinds = {STAGE1: ("occupancy", OccupancyNet), LMSCNET: ("lmscnet", OccupancyNet),
+             VOXFORMER_S: ("voxformer-s", VoxFormer)}
+    for path, (kind, network) in kinds.items():
+        state = torch.load(path, map_location="cpu", weights_only=True)  # plain tensors and values
+        assert state["kind"] == kind and isinstance(state["model_config"], dict)
+        model = pipeline.load_model(path)
+        assert isinstance(model, network) and not model.training
+        for name, tensor in model.state_dict().items():
+            assert torch.equal(tensor, state["model"][name]), name
+    with pytest.raises(ValueError, match="a 'occupancy' checkpoint .* expected 'voxformer-s'"):
+        pipeline.load_model(STAGE1, kind="voxformer-s")
+
+
+def test_m_out_is_theta_occ_of_the_voxelized_depth(frame):
+    image, depth, calib = frame
+    stage1 = pipeline.load_model(STAGE1)
+    occupancy = pipeline.m_out(stage1, depth, calib)
+    assert occupancy.dtype == bool and occupancy.shape == (128, 128, 16) and 0.01 < occupancy.mean() < 0.5
+    # by hand: Eq. 1 on the cropped depth, voxelize, Θ_occ, argmax
+    points = geometry.depth_to_lidar(depth[:370, :1220], calib["P2"], calib["Tr"])
+    with torch.no_grad():
+        logits = stage1(torch.from_numpy(geometry.voxelize(points))[None])
+    assert np.array_equal(occupancy, predict_occupancy(logits)[0].numpy())
+
+
+def test_predict_frame_voxformer_s_matches_the_model(frame):
+    image, depth, calib = frame
+    stage1, stage2 = pipeline.load_model(STAGE1), pipeline.load_model(VOXFORMER_S)
+    labels = pipeline.predict_frame(stage2, [image], calib, depth, stage1=stage1)
+    assert labels.dtype == np.uint8 and labels.shape == (256, 256, 32) and labels.max() < 20
+    occupancy = torch.from_numpy(pipeline.m_out(stage1, depth, calib))[None]
+    camera = Camera.from_calib(calib, (370, 1220))
+    direct = stage2.predict(torch.from_numpy(np.ascontiguousarray(image[:370, :1220]))[None, None], camera, occupancy)
+    assert np.array_equal(labels, direct[0].numpy())
+    target = kitti.completion_target(kitti.read_label(kitti.frame_path(SAMPLE, "00", kitti.VOXELS, 0, ".label")))
+    assert (labels[target == 9] == 9).mean() > 0.5  # the committed model finds most of the true road
+
+
+def test_predict_frame_lmscnet_reads_depth_alone(frame):
+    image, depth, calib = frame
+    lmscnet = pipeline.load_model(LMSCNET)
+    labels = pipeline.predict_frame(lmscnet, [], calib, depth)
+    with torch.no_grad():
+        coarse = lmscnet(torch.from_numpy(pipeline.m_in(depth, calib))[None])[0].argmax(0).numpy()  # (128, 128, 16)
+    assert np.array_equal(labels, coarse.repeat(2, 0).repeat(2, 1).repeat(2, 2))
+
+
+def test_predict_frame_errors_name_the_argument(frame):
+    image, depth, calib = frame
+    stage1, stage2 = pipeline.load_model(STAGE1), pipeline.load_model(VOXFORMER_S)
+    with pytest.raises(ValueError, match="VoxFormer needs stage1"):
+        pipeline.predict_frame(stage2, [image], calib, depth)
+    with pytest.raises(ValueError, match="reads T=1 images"):
+        pipeline.predict_frame(stage2, [image, image], calib, depth, stage1=stage1)
+    with pytest.raises(ValueError, match=r"images\[0\]: shape \(300, 1241, 3\) is smaller than the 370 x 1220 crop"):
+        pipeline.predict_frame(stage2, [image[:300]], calib, depth, stage1=stage1)
+    with pytest.raises(ValueError, match="depth: shape"):
+        pipeline.m_out(stage1, depth[:, :1000], calib)
+    with pytest.raises(ValueError, match="lidar_to_frame must be"):
+        pipeline.predict_frame(stage2, [image], calib, depth, stage1=stage1, lidar_to_frame=np.eye(4))

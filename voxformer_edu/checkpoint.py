@@ -1,0 +1,226 @@
+"""The pipeline's four models as a table, and checkpoint files that name their model.
+
+The models (`MODELS`, paper §3.3, §3.4 and the LMSCNet* baseline of Table 1):
+
+    kind          network                     reads              predicts
+    occupancy     occupancy.OccupancyNet      M_in               M_out, 2 logits (stage 1, Θ_occ)
+    lmscnet       occupancy.OccupancyNet      M_in               20 classes (LMSCNet*: Θ_occ with a class head)
+    voxformer-s   model.VoxFormer             image + M_out      20 classes (stage 2, one frame)
+    voxformer-t   model.VoxFormer             images + M_out     20 classes (stage 2, current + 4 earlier frames)
+
+A checkpoint is a dict of tensors and plain values only, so it loads with
+`torch.load(path, weights_only=True)`. It names its model, as nanoGPT's `model_args` do::
+
+    {"format": 2,
+     "kind": "voxformer-s",                       # a key of MODELS
+     "model_config": {...},                       # the model's own config (OccupancyConfig or VoxFormerConfig) as a dict
+     "model": state_dict,
+     ...}                                         # training state: "train_config", "optimizer", "rng", "step", ...
+
+so `load_model(path)` rebuilds any of the four from the file alone, without the trainer.
+Files of the first format (a "config" holding the trainer's settings and a preset name)
+are refused with the command that converts them (`scripts/convert_checkpoints.py`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from voxformer_edu import kitti
+from voxformer_edu.model import OFFSETS_S, OFFSETS_T, VoxFormer, VoxFormerConfig
+from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet
+
+__all__ = [
+    "Model", "MODELS", "FORMAT", "model_config", "build_model", "kind_of", "config_to_dict", "config_from_dict",
+    "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "load_model",
+]
+
+FORMAT = 2  # the checkpoint layout written here; 1 was the trainer's settings without the model's config
+
+
+@dataclass(frozen=True)
+class Model:
+    """One row of the table of models."""
+
+    kind: str  # the name a checkpoint stores
+    stage: int  # the pipeline stage it fills: 1 reads M_in alone, 2 reads images and M_out
+    semantic: bool  # predicts the 20 classes (scored like the benchmark) rather than occupancy
+    network: type  # the nn.Module class
+    config: type  # its config dataclass
+    description: str
+
+
+MODELS = {m.kind: m for m in (
+    Model("occupancy", 1, False, OccupancyNet, OccupancyConfig, "stage 1, Θ_occ: M_in -> M_out (occupancy)"),
+    Model("lmscnet", 1, True, OccupancyNet, OccupancyConfig, "LMSCNet*: Θ_occ with a 20-class head, M_in -> classes"),
+    Model("voxformer-s", 2, True, VoxFormer, VoxFormerConfig, "VoxFormer-S: current image + M_out -> classes"),
+    Model("voxformer-t", 2, True, VoxFormer, VoxFormerConfig, "VoxFormer-T: current + 4 earlier images + M_out -> classes"),
+)}
+
+
+def _row(kind: str) -> Model:
+    if kind not in MODELS:
+        raise ValueError(f"unknown model {kind!r}, expected one of {list(MODELS)}")
+    return MODELS[kind]
+
+
+def model_config(kind: str, preset: str, pretrained: str | None = None):
+    """The config of model `kind` at `preset`, a classmethod of its config ("tiny", "paper", ...).
+
+    Args:
+        kind: a key of `MODELS`.
+        preset: the name of a preset classmethod of the model's config class.
+        pretrained: VoxFormer only: local torchvision ResNet-50 weights for the paper preset's backbone.
+    """
+    row = _row(kind)
+    make = getattr(row.config, preset, None)
+    presets = [n for n, v in vars(row.config).items() if isinstance(v, classmethod)]
+    if make is None or preset not in presets:
+        raise ValueError(f"{row.config.__name__} has no preset {preset!r}, expected one of {presets}")
+    if row.network is OccupancyNet:
+        if pretrained is not None:
+            raise ValueError(f"model {kind!r}: pretrained weights are for VoxFormer's ResNet-50")
+        config = make()
+        return replace(config, classes=kitti.N_CLASSES) if row.semantic else config
+    if pretrained is not None and preset != "paper":
+        raise ValueError("pretrained: only the paper preset's ResNet-50 loads torchvision weights")
+    config = make(pretrained=pretrained) if pretrained is not None else make()
+    return replace(config, frame_offsets=OFFSETS_T if kind == "voxformer-t" else OFFSETS_S)
+
+
+def kind_of(config) -> str:
+    """The kind of model a config builds (the table's rows differ in classes and frames)."""
+    if isinstance(config, OccupancyConfig):
+        return "lmscnet" if config.classes == kitti.N_CLASSES else "occupancy"
+    if isinstance(config, VoxFormerConfig):
+        return "voxformer-s" if config.n_frames == 1 else "voxformer-t"
+    raise ValueError(f"not a model config: {type(config).__name__}")
+
+
+def build_model(kind: str, config) -> nn.Module:
+    """A freshly initialised model of `kind` from its config (checked against the kind)."""
+    row = _row(kind)
+    if not isinstance(config, row.config) or kind_of(config) != kind:
+        raise ValueError(f"model {kind!r}: the config describes a {kind_of(config)!r} model")
+    return row.network(config)
+
+
+# ----------------------------------------------------------------------------------------
+# Configs as plain dicts
+
+
+def config_to_dict(config) -> dict:
+    """A config dataclass as a dict of plain values (nested configs as dicts), for a checkpoint."""
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(cls, values: dict, source: str = "config"):
+    """The inverse of `config_to_dict`: nested configs rebuilt, lists back to tuples.
+
+    Fields missing from `values` take their defaults; a field the class does not have is
+    an error that names it.
+    """
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"{source}: {cls.__name__} has no field(s) {unknown}")
+    kwargs = {}
+    for name, value in values.items():
+        if dataclasses.is_dataclass(hints[name]):
+            value = config_from_dict(hints[name], value, source)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+# ----------------------------------------------------------------------------------------
+# Files
+
+
+def save_checkpoint(path, model: nn.Module, **state) -> None:
+    """Write `model` (with its kind and config) and any training `state` to `path`,
+    atomically (`kitti.atomic_write`: never a half-written file).
+
+    Args:
+        path: the file to write (its folder is created).
+        model: an `OccupancyNet` or `VoxFormer` (not wrapped in DistributedDataParallel).
+        state: further plain values and tensors to store ("step", "optimizer", ...).
+    """
+    config = model.config
+    if getattr(config, "backbone", None) is not None and config.backbone.pretrained is not None:
+        config = replace(config, backbone=replace(config.backbone, pretrained=None))  # the weights are in the file
+    payload = {"format": FORMAT, "kind": kind_of(config), "model_config": config_to_dict(config),
+               "model": model.state_dict(), **state}
+    kitti.atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def load_checkpoint(path) -> dict:
+    """Read a checkpoint (tensors and plain values only) and check that it names its model.
+
+    Raises:
+        FileNotFoundError: no file at `path`.
+        ValueError: not a readable checkpoint, or one of the first format (the message
+            says how to convert it).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a truncated or foreign file: say which
+        raise ValueError(f"{path}: not a readable voxformer_edu checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: not a voxformer_edu checkpoint (a {type(state).__name__}, not a dict)")
+    if "kind" not in state and "config" in state:
+        raise ValueError(f"{path}: a checkpoint of the first format, which does not name its model; convert it "
+                         f"with `python scripts/convert_checkpoints.py {path}`")
+    missing = [k for k in ("kind", "model_config", "model") if k not in state]
+    if missing:
+        raise ValueError(f"{path}: not a voxformer_edu checkpoint (no {missing}; a bare state_dict?)")
+    _row(state["kind"])  # a kind this version knows
+    return state
+
+
+def model_from_checkpoint(state: dict, device=None, source: str = "checkpoint") -> nn.Module:
+    """The trained model of a loaded checkpoint, on `device` (default the CPU) in eval mode."""
+    kind = state["kind"]
+    config = config_from_dict(_row(kind).config, state["model_config"], f"{source}: model_config")
+    try:
+        model = build_model(kind, config)
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()
+        raise ValueError(f"{source}: the weights do not fit the {kind} model its config describes "
+                         f"({first[0] if first else exc}...)") from None
+    return model.to(device or "cpu").eval()
+
+
+def load_model(path, device=None, kind: str | tuple[str, ...] | None = None) -> nn.Module:
+    """Any committed or trained model rebuilt from its file alone, in eval mode.
+
+    Args:
+        path: a checkpoint written by the trainer (model.pt or checkpoint.pt).
+        device: where the model goes (default the CPU).
+        kind: refuse a checkpoint of another kind (a key of `MODELS`, or several).
+
+    Returns:
+        `occupancy.OccupancyNet` (occupancy, lmscnet) or `model.VoxFormer` (voxformer-s/-t).
+    """
+    state = load_checkpoint(path)
+    if kind is not None:
+        wanted = (kind,) if isinstance(kind, str) else tuple(kind)
+        if state["kind"] not in wanted:
+            raise ValueError(f"{path}: a {state['kind']!r} checkpoint ({MODELS[state['kind']].description}); "
+                             f"expected {' or '.join(repr(k) for k in wanted)}")
+    return model_from_checkpoint(state, device, str(path))
