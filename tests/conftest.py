@@ -8,8 +8,8 @@ import pytest
 from voxformer_edu import kitti
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def calib() -> dict[str, np.ndarray]:
-    """KITTI odometry sequence 00's calibration, as `kitti.read_calib` returns it (a fresh
-    copy per test; tests/test_kitti.py checks every number)."""
+    """KITTI odometry sequence 00's calibration, as `kitti.read_calib` returns it (one dict
+    for the whole session: a test that changes a matrix copies it first)."""
     return kitti.sequence_00_calibration()

@@ -473,3 +473,30 @@ def test_self_attention_layer():
     assert out.shape == x.shape
     h = layer.norm1(x + layer.attn(x, None, grid))
     torch.testing.assert_close(out, layer.norm2(h + layer.ffn(h)))
+
+
+# ----------------------------------------------------------------------------------------
+# Dropout
+
+
+def test_dropout_drops_p_and_scales_the_rest():
+    drop = attention.Dropout(0.1).train()
+    x = torch.randn(1000, 1000, dtype=torch.float64, requires_grad=True)
+    torch.manual_seed(0)
+    y = drop(x)
+    kept = y != 0
+    # 10^6 draws: the dropped fraction is within 5 standard deviations of 6554 / 65536
+    p = 6554 / 65536
+    assert abs((~kept).double().mean().item() - p) < 5 * math.sqrt(p * (1 - p) / 1e6)
+    torch.testing.assert_close(y[kept], x[kept] * (1 / 0.9), rtol=0, atol=0)  # inverted: scaled by 1 / (1 - p)
+    y.sum().backward()
+    torch.testing.assert_close(x.grad, kept.double() * (1 / 0.9), rtol=0, atol=0)
+    torch.manual_seed(0)
+    assert torch.equal(drop(x), y)  # torch's generator: seeded, the same mask
+
+
+def test_dropout_is_the_identity_in_eval_mode_and_at_p_0():
+    x = torch.randn(7, 5)
+    assert attention.Dropout(0.5).eval()(x) is x and attention.Dropout(0.0).train()(x) is x
+    with pytest.raises(ValueError, match="p must lie in"):
+        attention.Dropout(1.0)

@@ -37,6 +37,9 @@ def test_the_table_of_models():
     assert checkpoint.model_config("lmscnet", "paper") == OccupancyConfig(**{**asdict(OccupancyConfig.paper()), "classes": 20})
     assert checkpoint.model_config("voxformer-t", "tiny").frame_offsets == OFFSETS_T
     assert checkpoint.model_config("voxformer-s", "paper") == VoxFormerConfig.paper()
+    assert checkpoint.model_config("voxformer-t", "small") == VoxFormerConfig.small(temporal=True)
+    with pytest.raises(ValueError, match="OccupancyConfig has no preset 'small'"):
+        checkpoint.model_config("occupancy", "small")
     with pytest.raises(ValueError, match="VoxFormerConfig has no preset 'huge'"):
         checkpoint.model_config("voxformer-s", "huge")
     with pytest.raises(ValueError, match="unknown model 'voxformer'"):

@@ -6,16 +6,12 @@ import torch
 from torch.utils.data import DataLoader
 
 from voxformer_edu import data, kitti
-from voxformer_edu.kitti import sequence_00_calibration as calibration
-
-P2 = calibration()["P2"]  # KITTI odometry sequence 00
 
 
 @pytest.fixture()
-def root(tmp_path):
+def root(tmp_path, calib):
     seq = kitti.sequence_dir(tmp_path, 0)
-    calib = {k: P2 for k in ("P0", "P1", "P2", "P3")}
-    calib["Tr"] = np.eye(4)
+    calib = {**{k: calib["P2"] for k in ("P0", "P1", "P2", "P3")}, "Tr": np.eye(4)}  # sequence 00's P2, Tr = I
     kitti.write_calib(seq / "calib.txt", calib)
     poses = np.tile(np.eye(4), (11, 1, 1))
     poses[:, 2, 3] = np.arange(11) * 1.0  # camera 0 moves 1 m forward (its z) per frame

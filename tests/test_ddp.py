@@ -25,12 +25,12 @@ STAGE1 = Path(__file__).resolve().parent.parent / "checkpoints" / "stage1_tiny" 
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
+def root(tmp_path_factory, calib):
     """One sequence of 2 labelled frames: a wall of depth in front of the camera."""
     root = tmp_path_factory.mktemp("ddp")
     rng = np.random.default_rng(0)
     seq_dir = kitti.sequence_dir(root, 0)
-    kitti.write_calib(seq_dir / "calib.txt", kitti.sequence_00_calibration())
+    kitti.write_calib(seq_dir / "calib.txt", calib)
     kitti.write_poses(seq_dir / "poses.txt", np.tile(np.eye(4), (6, 1, 1)))
     for f in (0, 5):
         depth = np.full((376, 1241), 8.0 + f, np.float32)

@@ -4,14 +4,11 @@ import numpy as np
 import pytest
 
 from voxformer_edu import depth
-from voxformer_edu.kitti import sequence_00_calibration as calibration
-
-CALIB = calibration()  # KITTI odometry sequence 00 (tests/test_synth.py checks every number)
-P2, P3 = CALIB["P2"], CALIB["P3"]
 
 
-def test_focal_baseline_of_sequence_00():
+def test_focal_baseline_of_sequence_00(calib):
     # f (t2x - t3x) with t = K^-1 P[:, 3]: t_x = (P[0, 3] - c_u P[2, 3]) / f
+    P2, P3 = calib["P2"], calib["P3"]
     expected = (45.38225 - 607.1928 * 0.003779761) - (-337.2877 - 607.1928 * 0.004915215)
     assert depth.stereo_focal_baseline(P2, P3) == pytest.approx(expected, rel=1e-12)
     assert depth.stereo_focal_baseline(P2, P3) / 718.856 == pytest.approx(0.5333, abs=1e-4)

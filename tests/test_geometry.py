@@ -6,14 +6,11 @@ import torch
 
 from voxformer_edu import geometry
 from voxformer_edu.grid import BENCHMARK_GRID, QUERY_GRID
-from voxformer_edu.kitti import sequence_00_calibration as calibration
-
-CALIB = calibration()  # KITTI odometry sequence 00 (tests/test_synth.py checks every number)
-P2, TR = CALIB["P2"], CALIB["Tr"]
 
 
-def test_project_known_point_by_hand():
+def test_project_known_point_by_hand(calib):
     # A point 10 m ahead of camera 0 on its optical axis, written in the LiDAR frame.
+    P2, TR = calib["P2"], calib["Tr"]
     X_cam0 = np.array([0.0, 0.0, 10.0])
     X_velo = np.linalg.inv(TR) @ np.append(X_cam0, 1.0)
     uv, depth = geometry.project_to_image(X_velo[None, :3], P2, TR)
@@ -25,13 +22,15 @@ def test_project_known_point_by_hand():
     assert abs(uv[0, 0] - 607.1928) > 4.0
 
 
-def test_split_projection_offset():
+def test_split_projection_offset(calib):
+    P2 = calib["P2"]
     K, t = geometry.split_projection(P2)
     np.testing.assert_allclose(K @ t, P2[:, 3], rtol=1e-12)
     assert 0.059 < t[0] < 0.061  # camera 2 sits about 6 cm from camera 0
 
 
-def test_backproject_then_project_is_identity_on_valid_pixels():
+def test_backproject_then_project_is_identity_on_valid_pixels(calib):
+    P2, TR = calib["P2"], calib["Tr"]
     rng = np.random.default_rng(0)
     H, W = 37, 122
     depth = rng.uniform(2.0, 60.0, (H, W))
@@ -46,7 +45,8 @@ def test_backproject_then_project_is_identity_on_valid_pixels():
     np.testing.assert_allclose(d, depth[valid], rtol=1e-9)
 
 
-def test_eq1_by_hand():
+def test_eq1_by_hand(calib):
+    P2 = calib["P2"]
     depth = np.zeros((200, 700))
     depth[185, 607] = 20.0  # near the principal point
     pts, valid = geometry.backproject_depth(depth, P2)
@@ -55,7 +55,8 @@ def test_eq1_by_hand():
     np.testing.assert_allclose(pts[0], expected, rtol=1e-12)
 
 
-def test_torch_and_numpy_agree():
+def test_torch_and_numpy_agree(calib):
+    P2, TR = calib["P2"], calib["Tr"]
     rng = np.random.default_rng(1)
     depth = rng.uniform(1, 50, (20, 30))
     pn = geometry.depth_to_lidar(depth, P2, TR)
@@ -95,8 +96,9 @@ def test_image_hits_and_normalisation():
     np.testing.assert_allclose(n, [[0.5 / 1220, 0.5 / 370], [1219.5 / 1220, 369.5 / 370]])
 
 
-def test_poses_between_frames():
+def test_poses_between_frames(calib):
     # camera 0 moves 2 m forward (its z) from frame 0 to frame 1
+    TR = calib["Tr"]
     poses = np.tile(np.eye(4), (2, 1, 1))
     poses[1, 2, 3] = 2.0
     L = geometry.lidar_poses(poses, TR)
@@ -117,7 +119,8 @@ def test_voxel_centres_voxelize_back(grid):
     assert geometry.voxelize(torch.as_tensor(c), grid).all()
 
 
-def test_projection_is_batched_over_frames():
+def test_projection_is_batched_over_frames(calib):
+    P2, TR = calib["P2"], calib["Tr"]
     rng = np.random.default_rng(4)
     points = rng.uniform([1, -20, -2], [50, 20, 4], (7, 3))
     Ts = np.stack([np.eye(4), np.eye(4)])

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from voxformer_edu import kitti
-from voxformer_edu.kitti import sequence_00_calibration as calibration
 
 def random_grid(seed, p=0.3):
     return np.random.default_rng(seed).random(kitti.GRID_SHAPE) < p
@@ -107,7 +106,7 @@ def test_write_label_rejects_train_ids_by_mistake(tmp_path):
 
 
 def calib_dict():
-    calib = calibration()  # KITTI odometry sequence 00, with a Tr of our own below
+    calib = kitti.sequence_00_calibration()  # with a Tr of our own below
     tr = np.eye(4)
     tr[:3, 3] = [0.1, -0.2, 0.3]
     calib["Tr"] = tr

@@ -98,6 +98,10 @@ def test_presets():
     assert VoxFormerConfig.paper(temporal=True).frame_offsets == OFFSETS_T == (0, -12, -9, -6, -3)
     assert (tiny.query_grid, tiny.queries.voxel_size, tiny.d, tiny.backbone.out_channels) == ((64, 64, 8), 0.8, 32, 32)
     assert tiny.output_shape == (128, 128, 16) and VoxFormerConfig.tiny(temporal=True).n_frames == 5
+    small = VoxFormerConfig.small()
+    assert (small.query_grid, small.queries.voxel_size, small.output_shape) == ((128, 128, 16), 0.4, (128, 128, 16))
+    assert {**small.__dict__, "query_grid": None} == {**tiny.__dict__, "query_grid": None}  # tiny's widths
+    assert VoxFormerConfig.small(temporal=True).frame_offsets == OFFSETS_T
 
 
 @pytest.mark.parametrize(

@@ -8,13 +8,13 @@ from voxformer_edu import checkpoint, evaluation, kitti, pipeline, train
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
+def root(tmp_path_factory, calib):
     """Two sequences of 2 labelled frames: a wall of depth in front of the camera."""
     root = tmp_path_factory.mktemp("stage1")
     rng = np.random.default_rng(0)
     for seq in (0, 1):
         seq_dir = kitti.sequence_dir(root, seq)
-        kitti.write_calib(seq_dir / "calib.txt", kitti.sequence_00_calibration())
+        kitti.write_calib(seq_dir / "calib.txt", calib)
         kitti.write_poses(seq_dir / "poses.txt", np.tile(np.eye(4), (6, 1, 1)))
         for f in (0, 5):
             depth = np.full((376, 1241), 8.0 + 4 * seq + f, np.float32)

@@ -11,10 +11,7 @@ from rerun.chunk import RrdReader
 
 from voxformer_edu import geometry, kitti, record, viz, voxels
 from voxformer_edu.grid import VoxelGrid
-from voxformer_edu.kitti import sequence_00_calibration as calibration
 
-CALIB = calibration()  # KITTI odometry sequence 00 (tests/test_synth.py checks every number)
-P2, TR = CALIB["P2"], CALIB["Tr"]
 
 CAR, ROAD, VEGETATION = 1, 9, 15
 
@@ -240,7 +237,8 @@ def component_values(path, entity, component):
 
 
 @pytest.fixture(scope="module")
-def recording(tmp_path_factory):
+def recording(tmp_path_factory, calib):
+    P2, TR = calib["P2"], calib["Tr"]
     path = tmp_path_factory.mktemp("rrd") / "scene.rrd"
     rng = np.random.default_rng(0)
     prediction = np.zeros((128, 128, 16), dtype=np.uint8)
@@ -261,7 +259,7 @@ def recording(tmp_path_factory):
     return path, prediction
 
 
-def test_recording_holds_the_expected_entities(recording):
+def test_recording_holds_the_expected_entities(calib, recording):
     path, _ = recording
     entities = record.read_entities(path)
     assert {"ViewCoordinates:xyz", "AnnotationContext:context"} <= entities["world"]
@@ -308,7 +306,8 @@ def test_recording_frame_timeline(recording):
     assert all(c.is_static for c in chunks_of(path, "world"))
 
 
-def test_recorded_camera_pose_reprojects_like_geometry(recording):
+def test_recorded_camera_pose_reprojects_like_geometry(calib, recording):
+    P2, TR = calib["P2"], calib["Tr"]
     path, _ = recording
     translation = np.array(component_values(path, "world/camera", "Transform3D:translation")[0])
     R = np.array(component_values(path, "world/camera", "Transform3D:mat3x3")[0]).reshape(3, 3, order="F")
@@ -326,7 +325,8 @@ def test_recorded_camera_pose_reprojects_like_geometry(recording):
     assert 0.05 < (translation - cam0_position)[1] < 0.07
 
 
-def test_recorder_rejects_bad_input(tmp_path):
+def test_recorder_rejects_bad_input(calib, tmp_path):
+    P2, TR = calib["P2"], calib["Tr"]
     image = np.zeros((6, 8, 3), dtype=np.uint8)
     with record.Recorder(tmp_path / "bad.rrd") as rec:
         with pytest.raises(ValueError, match=r"shape \(X, Y, Z\)"):

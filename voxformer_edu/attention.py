@@ -43,7 +43,7 @@ from voxformer_edu.grid import VoxelGrid
 
 __all__ = [
     "deformable_attention_core", "deformable_attention_core_3d", "DeformableCrossAttention",
-    "DeformableSelfAttention3D", "FeedForward", "CrossAttentionLayer", "SelfAttentionLayer",
+    "DeformableSelfAttention3D", "Dropout", "FeedForward", "CrossAttentionLayer", "SelfAttentionLayer",
 ]
 
 # ----------------------------------------------------------------------------------------
@@ -313,6 +313,35 @@ class DeformableSelfAttention3D(nn.Module):
 # The stage-2 layers: attention, residual, norm, feed-forward, norm (post-norm)
 
 
+class Dropout(nn.Module):
+    """Inverted dropout (each element zeroed with probability p, the rest scaled by 1/(1 - p)),
+    with a cheap mask: 16 random bits per element, drawn four elements to one 64-bit integer,
+    so p is rounded to a multiple of 1/65536 (0.1 becomes 6554/65536 = 0.100006). On a CPU
+    that is about 3x faster than `nn.Dropout`'s Bernoulli draws, which over the 262,144 voxels
+    of the self-attention layers cost as much as the attention itself. The mask kept for the
+    backward pass is bool (one byte per element). The draws come from torch's generator, so
+    seeding and a checkpoint's random state repeat them exactly.
+    """
+
+    def __init__(self, p: float = 0.1):
+        super().__init__()
+        if not 0 <= p < 1:
+            raise ValueError(f"Dropout: p must lie in [0, 1), got {p}")
+        self.p = p
+        self.threshold = -(2**15) + round(p * 2**16)  # int16 draws below it are dropped
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not self.training or self.threshold == -(2**15):
+            return x
+        n = x.numel()
+        bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_(-(2**63), 2**63 - 1)
+        keep = bits.view(torch.int16)[:n].view(x.shape) >= self.threshold  # (*x.shape) bool
+        return torch.where(keep, x, 0.0).mul_(1 / (1 - self.p))
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
 class FeedForward(nn.Module):
     """The position-wise MLP of a transformer layer: d -> ffn_dim -> d, ReLU, dropout."""
 
@@ -320,7 +349,7 @@ class FeedForward(nn.Module):
         super().__init__()
         self.fc1 = nn.Linear(d, ffn_dim)
         self.fc2 = nn.Linear(ffn_dim, d)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         for fc in (self.fc1, self.fc2):
             nn.init.xavier_uniform_(fc.weight)
             nn.init.zeros_(fc.bias)
@@ -343,7 +372,7 @@ class CrossAttentionLayer(nn.Module):
     def __init__(self, d: int = 128, heads: int = 8, levels: int = 1, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1):
         super().__init__()
         self.attn = DeformableCrossAttention(d, heads, levels, points)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.norm1 = _layer_norm(d)
         self.ffn = FeedForward(d, ffn_dim, dropout)
         self.norm2 = _layer_norm(d)
@@ -377,7 +406,7 @@ class SelfAttentionLayer(nn.Module):
     def __init__(self, d: int = 128, heads: int = 8, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1):
         super().__init__()
         self.attn = DeformableSelfAttention3D(d, heads, points)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.norm1 = _layer_norm(d)
         self.ffn = FeedForward(d, ffn_dim, dropout)
         self.norm2 = _layer_norm(d)

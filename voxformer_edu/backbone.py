@@ -50,6 +50,12 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+__all__ = [
+    "IMAGENET_MEAN", "IMAGENET_STD", "STRIDE", "ImageBackboneConfig", "normalize_images", "conv3x3", "conv1x1",
+    "BasicBlock", "Bottleneck", "RESNET_LAYOUTS", "ResNet", "FPN", "ImageBackbone", "LoadResult",
+    "load_torchvision_state_dict",
+]
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)  # per-channel RGB mean of ImageNet, in [0, 1] (torchvision's convention)
 IMAGENET_STD = (0.229, 0.224, 0.225)  # per-channel RGB standard deviation of ImageNet, in [0, 1]
 STRIDE = 16  # total stride of layer3, the only stage VoxFormer reads

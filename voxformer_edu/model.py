@@ -43,7 +43,7 @@ never reads: 43,051,924 + 14,964,736 = 58,016,660, within 0.2 % of 57.90 M.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 import torch.nn as nn
@@ -126,6 +126,15 @@ class VoxFormerConfig:
             frame_offsets=OFFSETS_T if temporal else OFFSETS_S,
             output_shape=(128, 128, 16),
         )
+
+    @classmethod
+    def small(cls, temporal: bool = False) -> "VoxFormerConfig":
+        """The paper's query grid on a CPU budget: `tiny`'s widths (ResNet-18 at a quarter
+        width, d = 32, 4 heads of 4 points, one layer of each attention) on the paper's
+        128 x 128 x 16 queries of 0.4 m, one per voxel of stage 1's M_out, so a pole or a
+        person is no longer smaller than its query; logits at 128 x 128 x 16 (train against
+        `target_1_2`), like LMSCNet*'s."""
+        return replace(cls.tiny(temporal), query_grid=QUERY_GRID.shape)
 
 
 def _check_config(config: VoxFormerConfig) -> None:

@@ -32,6 +32,11 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
+__all__ = [
+    "OccupancyConfig", "DoubleConv2d", "Encoder2d", "Decoder2d", "DilatedBranch3d", "OccupancyHead3d",
+    "OccupancyNet", "predict_occupancy",
+]
+
 
 @dataclass
 class OccupancyConfig:

@@ -35,6 +35,8 @@ from voxformer_edu.grid import VoxelGrid
 from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES
 from voxformer_edu.voxels import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, grid_of, occupied_voxels
 
+__all__ = ["WORLD", "class_annotations", "Recorder", "read_entities"]
+
 WORLD = "world"  # root entity: the LiDAR frame, Z up
 
 

@@ -24,6 +24,11 @@ from voxformer_edu.grid import VoxelGrid
 from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES
 from voxformer_edu.voxels import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, drawn_voxels, grid_of, occupied_voxels
 
+__all__ = [
+    "BACKGROUND_COLOR", "show_image", "show_depth", "occupancy_by_truth", "bev_image", "side_image", "bev",
+    "side_view", "voxels_3d", "legend", "class_iou_bars", "error_vs_distance",
+]
+
 BACKGROUND_COLOR = (255, 255, 255)  # RGB of columns with nothing occupied
 # Colour of every uint8 label value: train ids 0..19 and 255 (ignored); 20..254 never occur.
 _PALETTE = np.zeros((256, 3), dtype=np.uint8)

@@ -1,0 +1,100 @@
+"""One VoxFormer-S training step per CPU-sized preset, the budget of the retrained models.
+
+    python benchmarks/bench_step.py [--threads 1] [--repeats 5] [--presets tiny small]
+
+A step is what the trainer does per batch of one: the forward pass on frame 0 of the bundled
+sample (its image, the committed stage-1 network's M_out, the 1:2 target), the release's
+loss (`losses.ssc_loss`), backward, gradient clipping at 35 and one AdamW step, the model in
+train mode (dropout on). Each preset runs in a fresh child process: two warm-up steps, then
+the median of `--repeats` steps; the forward pass alone is timed the same way. Memory is the
+child's peak resident set during the timed steps (VmHWM, reset just before them). Prints a
+Markdown table for the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from measure import machine, peak_mb, reset_peak
+
+from voxformer_edu import losses, pipeline
+from voxformer_edu.model import VoxFormer, VoxFormerConfig
+from voxformer_edu.resources import checkpoint_path, sample_root
+
+
+def step_cost(preset: str, repeats: int) -> dict:
+    """Median step and forward times (s) and the peak memory (MiB) of one preset."""
+    torch.manual_seed(0)
+    stage1 = pipeline.load_model(checkpoint_path("stage1_tiny"), kind="occupancy")
+    frames = pipeline.Stage2Frames(sample_root(), ["00"], stage1=stage1, progress=False)
+    batch = torch.utils.data.default_collate([frames[0]])
+    camera, target = pipeline.camera_of(batch), batch["target_1_2"]
+    net = VoxFormer(getattr(VoxFormerConfig, preset)()).train()
+    weights = losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES)
+    params = [p for p in net.parameters() if p.requires_grad]
+    optimiser = torch.optim.AdamW(params, lr=1e-3, weight_decay=0.01)
+
+    def forward():
+        return net(batch["images"], camera, batch["m_out"])  # (1, 20, 128, 128, 16)
+
+    def step():
+        loss = losses.ssc_loss(forward(), target, weights)["loss"]
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 35.0)
+        optimiser.step()
+
+    def median_time(f) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            f()
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+
+    for _ in range(2):
+        step()
+    before = reset_peak()
+    step_s = median_time(step)
+    peak = peak_mb()
+    with torch.no_grad():
+        forward_s = median_time(forward)
+    return {"step": step_s, "forward": forward_s, "peak": peak, "added": peak - before,
+            "queries": net.config.queries.n_voxels, "parameters": sum(p.numel() for p in net.parameters())}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--presets", nargs="+", default=["tiny", "small"])
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:  # a fresh process per preset: no memory reused from an earlier one
+        torch.set_num_threads(args.threads)
+        print(json.dumps(step_cost(args.child, args.repeats)))
+        return
+    print(f"Machine: {machine()}\n")
+    print(f"One VoxFormer-S training step (forward, ssc_loss, backward, clip, AdamW), batch 1, frame 0 of the sample, "
+          f"{args.threads} thread(s); median of {args.repeats} after 2 warm-up steps.\n")
+    print("| preset | query grid | queries | parameters | step | forward (no grad) | peak memory |")
+    print("|---|---|---|---|---|---|---|")
+    for preset in args.presets:
+        cmd = [sys.executable, __file__, "--child", preset, "--threads", str(args.threads), "--repeats", str(args.repeats)]
+        done = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parent, check=True)
+        r = json.loads(done.stdout.strip().splitlines()[-1])
+        grid = " x ".join(map(str, getattr(VoxFormerConfig, preset)().query_grid))
+        print(f"| {preset} | {grid} | {r['queries']:,} | {r['parameters']:,} | {r['step']:.2f} s | {r['forward']:.2f} s "
+              f"| {r['peak']:.0f} MiB |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,47 @@
+"""Where the bundled sample and the committed checkpoints are, however the package is installed.
+
+In a git clone or an editable install they are the repository's `data_samples/` and
+`checkpoints/`, beside the package; a wheel (`pip install .`) carries the same folders
+inside the package, as `voxformer_edu/data_samples` and `voxformer_edu/checkpoints`
+(pyproject.toml maps them there). `VOXFORMER_EDU_HOME`, when set, names a folder holding
+both instead (a copy on a shared server, say). So the demo, the notebooks and the tests
+find them from any working directory.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+__all__ = ["HOME_VARIABLE", "home", "sample_root", "checkpoint_path"]
+
+HOME_VARIABLE = "VOXFORMER_EDU_HOME"  # a folder holding data_samples/ and checkpoints/
+_PACKAGE = Path(__file__).resolve().parent
+
+
+def home() -> Path:
+    """The folder holding `data_samples/` and `checkpoints/`.
+
+    Raises:
+        FileNotFoundError: none of the places above holds them (the message names each).
+    """
+    places = [Path(os.environ[HOME_VARIABLE])] if os.environ.get(HOME_VARIABLE) else []
+    places += [_PACKAGE.parent, _PACKAGE]  # a clone or an editable install; a wheel
+    for place in places:
+        if (place / "data_samples" / "sequences").is_dir() and (place / "checkpoints").is_dir():
+            return place
+    raise FileNotFoundError(
+        "the bundled sample and checkpoints are not installed: looked for data_samples/ and checkpoints/ in "
+        + ", ".join(str(p) for p in places) + f"; set {HOME_VARIABLE} to a folder holding both (a copy of the "
+        "repository's) or pass the paths explicitly"
+    )
+
+
+def sample_root() -> Path:
+    """The bundled sample's SemanticKITTI root (it holds `sequences/00/`)."""
+    return home() / "data_samples"
+
+
+def checkpoint_path(name: str) -> Path:
+    """`checkpoints/NAME/model.pt` of a committed model: "stage1_tiny", "voxformer_s_tiny", "lmscnet_paper"."""
+    return home() / "checkpoints" / name / "model.pt"
