@@ -48,9 +48,10 @@ Determinism
     so the same seed writes the same bytes (`generate`; module `write`).
 
 Speed
-    On two CPU cores: about 1.2 s for a stereo pair and its depth and about 2.2 s for the
-    ground truth of a labelled frame (64 x 2048 LiDAR, 16 sweeps), so about 1.6 s per
-    frame over a sequence. `SynthConfig.tiny()` trades LiDAR resolution for speed in tests.
+    On two shared CPU cores: about 1.5 s for a stereo pair and its depth and about 2.5 s
+    for the ground truth of a labelled frame (64 x 2048 LiDAR, 16 sweeps), and about 3 s
+    per frame over a 20-frame sequence, files written. `SynthConfig.tiny()` trades LiDAR
+    resolution for speed in tests.
 """
 
 from voxformer_edu.synth.config import FRAME_DT, GROUND_Z, IMAGE_SIZE, LIDAR_HEIGHT, SynthConfig

@@ -12,7 +12,7 @@ import numpy as np
 from voxformer_edu.synth.config import GROUND_Z
 from voxformer_edu.synth.objects import (
     Pose, add_bicycle, add_building, add_bus, add_car, add_lamp, add_motorcycle, add_person, add_sign, add_traffic_light,
-    add_tree, add_bush, add_truck,
+    add_shrub_bed, add_tree, add_bush, add_truck,
 )
 from voxformer_edu.synth.primitives import (
     ASPHALT, FENCE_METAL, FENCE_WOOD, FOLIAGE, GRASS, GRAVEL, PARKING, PAVING, PrimitiveBuilder, empty_primitives,
@@ -20,6 +20,24 @@ from voxformer_edu.synth.primitives import (
 
 __all__ = ["Road", "Street", "BlockSide", "split_blocks", "add_ground", "furnish_block_side", "add_crossing",
            "make_traffic"]
+
+STREET_TREE_SPACING = (7.0, 12.0)  # metres between street trees of a row (sequence 00: about 8-10 m)
+TREE_PIT_LENGTH = (2.0, 5.0)  # metres, length of the shrub bed around a street tree (read off the sequence-00 images)
+# What stands along sequence 00 (read off its images and its two labelled scans): houses of
+# two to four floors in a nearly closed row, their fronts 5-12 m from the car, with shrub
+# beds and hedges before them, and cars parked along both kerbs. Green blocks without
+# houses are rare there.
+PARK_SHARE = 0.1  # share of the non-city block sides that are green (park), not houses
+PARKING_SHARE = {"urban": 0.8, "suburban": 0.7, "park": 0.4}  # share of block sides with a parking strip
+HOUSE_FLOORS = (2, 5)  # floors of a residential house, [low, high)
+HOUSE_SETBACK = (0.3, 2.5)  # metres from the lot's front to the house
+HOUSE_GAP = (2.0, 6.0)  # metres between neighbouring houses
+# Vehicles parked at the kerb and the length of kerb each takes (metres). Sequence 00's
+# kerbs hold cars only; SemanticKITTI's voxels have about one truck or other-vehicle voxel
+# per ten car voxels, and a bus or truck is two to three cars long.
+PARKED_VEHICLES = ((add_car, 4.8), (add_bus, 12.5), (add_truck, 10.0), (add_motorcycle, 2.0))
+PARKED_VEHICLE_SHARES = (0.95, 0.01, 0.02, 0.02)
+PARKING_GAP_SHARE = 0.5  # share of free places along a parking strip (sequence 00's kerbs have gaps between cars)
 
 
 # ----------------------------------------------------------------------------------------
@@ -119,7 +137,7 @@ def split_blocks(stream, road, crossings) -> list[BlockSide]:
     `stream(*part)` gives the random generator of a part of the world; `crossings` holds
     (s_cross, half_width, walk_width) of each cross street.
     """
-    urbanity = stream(105).uniform(0.1, 0.75)  # share of city blocks; the rest residential or green
+    urbanity = stream(105).uniform(0.1, 0.6)  # share of city blocks; the rest residential or green (sequence 00's look)
     edges = [road.s[0]]
     for s_cross, half_width, walk_width in crossings:
         edges += [s_cross - half_width - walk_width, s_cross + half_width + walk_width]
@@ -136,8 +154,9 @@ def split_blocks(stream, road, crossings) -> list[BlockSide]:
             for side in (-1, 1):
                 rng = stream(106, i, j, side + 1)
                 draw = rng.random()
-                kind = "urban" if draw < urbanity else ("suburban" if draw < urbanity + (1 - urbanity) * 0.7 else "park")
-                parking = rng.random() < (0.75 if kind == "urban" else 0.5)
+                kind = ("urban" if draw < urbanity else
+                        "suburban" if draw < urbanity + (1 - urbanity) * (1 - PARK_SHARE) else "park")
+                parking = rng.random() < PARKING_SHARE[kind]
                 sides.append(BlockSide(s_start, s_end, side, kind, parking, rng))
     return sides
 
@@ -250,16 +269,27 @@ def furnish_block_side(builder, road, street, block_side: BlockSide):
     taken = []  # arc lengths used on the kerb line
 
     rng = builder.rng = streams[0]
-    # street trees (on the verge, or in the walkway near the kerb when it is wide)
-    if (street.verge[i] > 0 or (street.sidewalk[i] >= 2.8 and rng.random() < 0.7)
-            or (block_side.kind != "urban" and rng.random() < 0.5)):
+    # street trees (on the verge, or in the walkway near the kerb), in rows like sequence 00's
+    tree_share = 0.5 if block_side.kind == "urban" else 0.85
+    if street.verge[i] > 0 or rng.random() < tree_share:
         lateral = kerb_line + street.verge[i] / 2 if street.verge[i] > 0 else kerb_line + 0.7
         z = terrain_z if street.verge[i] > 0 else kerb_z
+        pits = street.verge[i] == 0 and rng.random() < 0.9  # planted beds around trees in the walkway
         s = s_start + rng.uniform(1, 6)
         while s < s_end - 1:
             add_tree(builder, place(s, lateral, z), rng)
+            if pits:
+                add_shrub_bed(builder, place(s, lateral, z), rng.uniform(*TREE_PIT_LENGTH), 1.2, rng.uniform(0.3, 0.8), rng)
             taken.append(s)
-            s += rng.uniform(8, 14)
+            s += rng.uniform(*STREET_TREE_SPACING)
+    if street.verge[i] > 0 and rng.random() < 0.85:  # the verge planted with low shrubs, in stretches
+        lateral = kerb_line + street.verge[i] / 2
+        s = s_start + rng.uniform(0, 3)
+        while s < s_end - 2:
+            length = min(rng.uniform(4, 15), s_end - s)
+            add_shrub_bed(builder, place(s + length / 2, lateral, terrain_z), length, street.verge[i] - 0.3,
+                          rng.uniform(0.3, 0.9), rng)
+            s += length + rng.uniform(0.8, 4)
     # lamps and signs near the kerb
     lateral = kerb_line + (street.verge[i] / 2 if street.verge[i] > 0 else 0.35)
     z = terrain_z if street.verge[i] > 0 else kerb_z
@@ -282,16 +312,15 @@ def furnish_block_side(builder, road, street, block_side: BlockSide):
     if block_side.parking:
         s = s_start + rng.uniform(0.5, 4)
         while s < s_end - 2:
-            if rng.random() < 0.2:
+            if rng.random() < PARKING_GAP_SHARE:
                 s += rng.uniform(4, 10)
                 continue
-            draw = rng.random()
-            length = 4.8 if draw < 0.86 else (12.5 if draw < 0.91 else (10.0 if draw < 0.94 else 2.0))
+            vehicle = rng.choice(len(PARKED_VEHICLES), p=PARKED_VEHICLE_SHARES)
+            template, length = PARKED_VEHICLES[vehicle]
             if s + length > s_end:
                 break
             pose = place(s + length / 2, street.road_edge + street.strip_width / 2 + rng.uniform(-0.12, 0.12), 0.0,
                          (0.0 if sign < 0 else math.pi) + rng.uniform(-0.03, 0.03))
-            template = add_car if draw < 0.86 else (add_bus if draw < 0.91 else (add_truck if draw < 0.94 else add_motorcycle))
             template(builder, pose, rng)
             s += length + rng.uniform(0.5, 2.5)
 
@@ -330,6 +359,11 @@ def _add_city_block(builder, rng, place, s_start, s_end, walk_end, terrain_z, si
             break
         depth = rng.uniform(10, 16)
         setback = rng.uniform(0, 1.0) if rng.random() < 0.7 else 0.0
+        if rng.random() < 0.5:  # a front garden of low shrubs or a hedge
+            setback = rng.uniform(2.0, 4.5)
+            bed_width = setback - rng.uniform(0.3, 1.0)
+            add_shrub_bed(builder, place(s + width / 2, walk_end + bed_width / 2, terrain_z), width - 1.0, bed_width,
+                          rng.uniform(0.4, 1.3), rng)
         add_building(builder, rng, place(s + width / 2, walk_end + setback + depth / 2), width, depth, "urban",
                      int(rng.integers(2, 7)), (0, -sign))
         s += width
@@ -347,45 +381,50 @@ def _add_city_block(builder, rng, place, s_start, s_end, walk_end, terrain_z, si
 
 
 def _add_suburban_lots(builder, rng, place, s_start, s_end, lot_front, terrain_z, sign):
-    """Houses set back on lots, each with a gravel drive, a hedge or a fence along the
-    front, trees and bushes; `lot_front` is the lots' lateral offset."""
+    """A row of houses a little back from the walkway, each with a hedge, a fence or
+    nothing along its front, a shrub bed before it, and a gravel drive, trees and bushes in
+    the gap to the next; `lot_front` is the lots' lateral offset."""
     s = s_start
     while s < s_end - 8:
-        lot = min(rng.uniform(14, 24), s_end - s)
-        if lot < 8:
+        width = min(rng.uniform(10, 20), s_end - s - 1)
+        if width < 6:
             break
-        width = rng.uniform(6, max(6.5, min(13, lot - 2)))
-        depth = rng.uniform(8, 11)
-        setback = rng.uniform(4, 9)
-        mid = s + lot / 2 + rng.uniform(-1, 1)
-        add_building(builder, rng, place(mid, lot_front + setback + depth / 2), width, depth, "suburban",
-                     int(rng.integers(1, 3)), (0, -sign))
-        drive = s + rng.uniform(1.5, 3) if rng.random() < 0.5 else s + lot - rng.uniform(1.5, 3)
-        pose = place(drive, lot_front + setback / 2, 0.0)
-        builder.box(pose.point(0, 0, terrain_z - 0.1), (1.4, setback / 2, 0.11), pose.yaw, 49, GRAVEL, (0.45, 0.43, 0.4))
+        gap = rng.uniform(*HOUSE_GAP)
+        depth = rng.uniform(9, 12)
+        setback = rng.uniform(*HOUSE_SETBACK)
+        front_start, front_end = s, s + width
+        add_building(builder, rng, place(s + width / 2, lot_front + setback + depth / 2), width, depth, "suburban",
+                     int(rng.integers(*HOUSE_FLOORS)), (0, -sign))
+        if gap > 3.2:  # a gravel drive beside the house
+            pose = place(s + width + gap / 2, lot_front + (setback + depth) / 2, 0.0)
+            builder.box(pose.point(0, 0, terrain_z - 0.1), (1.4, (setback + depth) / 2, 0.11), pose.yaw, 49, GRAVEL,
+                        (0.45, 0.43, 0.4))
         draw = rng.random()
-        front_start, front_end = (s, drive - 1.6) if drive - s > 5 else (drive + 1.6, s + lot)  # the front beside the drive
-        if front_end - front_start > 1:
-            if draw < 0.4:  # a hedge
-                hedge_width, hedge_height = rng.uniform(0.7, 1.1), rng.uniform(0.9, 1.8)
-                pose = place(0.5 * (front_start + front_end), lot_front + hedge_width / 2, terrain_z)
-                builder.box(pose.point(0, 0, hedge_height / 2),
-                            (0.5 * (front_end - front_start), hedge_width / 2, hedge_height / 2), pose.yaw, 70, FOLIAGE,
-                            tuple(np.array((0.13, 0.25, 0.07)) * rng.uniform(0.8, 1.2, 3)), (1.0,))
-            elif draw < 0.75:  # a fence
-                fence_height = rng.uniform(1.0, 1.6)
-                pose = place(0.5 * (front_start + front_end), lot_front + 0.05, terrain_z)
-                wood = rng.random() < 0.6
-                builder.box(pose.point(0, 0, fence_height / 2), (0.5 * (front_end - front_start), 0.02, fence_height / 2),
-                            pose.yaw, 51, FENCE_WOOD if wood else FENCE_METAL,
-                            (0.45, 0.33, 0.22) if wood else (0.2, 0.24, 0.2))
+        edge_width = 0.0  # metres of the front taken by a hedge or fence
+        if draw < 0.4:  # a hedge
+            edge_width, hedge_height = rng.uniform(0.7, 1.1), rng.uniform(0.9, 1.8)
+            pose = place(0.5 * (front_start + front_end), lot_front + edge_width / 2, terrain_z)
+            builder.box(pose.point(0, 0, hedge_height / 2),
+                        (0.5 * (front_end - front_start), edge_width / 2, hedge_height / 2), pose.yaw, 70, FOLIAGE,
+                        tuple(np.array((0.13, 0.25, 0.07)) * rng.uniform(0.8, 1.2, 3)), (1.0,))
+        elif draw < 0.6:  # a fence
+            edge_width, fence_height = 0.1, rng.uniform(1.0, 1.6)
+            pose = place(0.5 * (front_start + front_end), lot_front + 0.05, terrain_z)
+            wood = rng.random() < 0.6
+            builder.box(pose.point(0, 0, fence_height / 2), (0.5 * (front_end - front_start), 0.02, fence_height / 2),
+                        pose.yaw, 51, FENCE_WOOD if wood else FENCE_METAL,
+                        (0.45, 0.33, 0.22) if wood else (0.2, 0.24, 0.2))
+        bed_width = setback - edge_width - 0.3
+        if bed_width > 0.5 and rng.random() < 0.8:  # a bed of shrubs before the house
+            pose = place(0.5 * (front_start + front_end), lot_front + edge_width + 0.1 + bed_width / 2, terrain_z)
+            add_shrub_bed(builder, pose, width - 0.6, bed_width, rng.uniform(0.3, 0.9), rng)
         for _ in range(rng.integers(0, 3)):
-            add_tree(builder, place(s + rng.uniform(1, lot - 1), lot_front + rng.uniform(2, max(2.5, setback - 1.5)),
+            add_tree(builder, place(s + width + rng.uniform(0, gap), lot_front + rng.uniform(1, setback + depth / 2),
                                     terrain_z), rng, big=0.8)
         for _ in range(rng.integers(0, 4)):
-            add_bush(builder, place(s + rng.uniform(0.5, lot - 0.5), lot_front + rng.uniform(1.2, setback), terrain_z,
-                                    rng.uniform(0, math.pi)), rng)
-        s += lot
+            add_bush(builder, place(s + width + rng.uniform(0, gap), lot_front + rng.uniform(0.8, setback + depth),
+                                    terrain_z, rng.uniform(0, math.pi)), rng)
+        s += width + gap
 
 
 def _add_park(builder, rng, place, s_start, s_end, walk_end, terrain_z):

@@ -282,9 +282,9 @@ def _car_body_albedo(material, surface):
 
 
 def _glazed(paint, glass):
-    """Paint with windows: glass mirrors the sky and shines."""
+    """Paint with windows: tinted glass mirrors part of the sky and shines."""
     albedo = np.where(glass[:, None], _GLASS, paint)
-    mirror = np.where(glass, 1.0, 0.06).astype(np.float32)
+    mirror = np.where(glass, 0.45, 0.06).astype(np.float32)
     gloss = np.where(glass, 0.9, 0.5).astype(np.float32)
     return albedo, mirror, gloss
 
@@ -347,7 +347,9 @@ def _foliage_albedo(material, surface):
     octaves = ((0.04, 0.9), (0.1, 0.7), (0.3, 0.5), (1.0, 0.3))
     grain = (n[:, 0] * fbm(ly + seed, lz, fp, 81, octaves) + n[:, 1] * fbm(lx - seed, lz, fp, 82, octaves)
              + n[:, 2] * fbm(lx, ly + seed, fp, 83, octaves)) / (n.sum(1) + 1e-6)
-    clump = np.clip(0.55 + 1.4 * grain, 0.12, 1.5)
+    clump = np.clip(0.5 + 2.0 * grain, 0.08, 1.6)
+    gaps = np.clip((value_noise(lx / 0.35 + seed, (ly + lz) / 0.35, 85) - 0.72) * 6, 0, 1)  # deep holes between leaf clumps
+    clump = clump * (1 - 0.8 * gaps * np.clip(0.35 / fp - 0.5, 0, 1))
     height = np.clip(0.5 + 0.5 * lz / surface.half[:, 2], 0, 1)
     occlusion = 0.45 + 0.55 * height
     yellow = (cell_value(lx / 0.5 + seed, lz / 0.5, 84) > 0.9) * 0.3

@@ -14,7 +14,7 @@ from voxformer_edu.synth.primitives import (
 
 __all__ = [
     "Pose", "add_car", "add_truck", "add_bus", "add_person", "add_bicycle", "add_motorcycle", "add_tree", "add_bush",
-    "add_lamp", "add_sign", "add_traffic_light", "add_building",
+    "add_shrub_bed", "add_lamp", "add_sign", "add_traffic_light", "add_building",
 ]
 
 
@@ -35,6 +35,20 @@ _CAR_PAINTS = (
     (0.82, 0.82, 0.80), (0.62, 0.63, 0.64), (0.05, 0.05, 0.06), (0.25, 0.26, 0.28), (0.55, 0.06, 0.05),
     (0.08, 0.16, 0.45), (0.04, 0.08, 0.22), (0.20, 0.30, 0.22), (0.60, 0.55, 0.45), (0.75, 0.72, 0.68),
 )
+# How often each paint is drawn: KITTI's German streets are mostly black, grey, silver and
+# white cars (seen in the sequence-00 images), with a few coloured ones.
+_CAR_PAINT_WEIGHTS = np.array((0.14, 0.17, 0.22, 0.17, 0.05, 0.05, 0.07, 0.03, 0.04, 0.06))
+# Car size: KITTI's 3D object benchmark has a mean car of 3.88 m x 1.63 m x 1.53 m (l, w, h);
+# compact hatchbacks to estate cars spread around it.
+CAR_LENGTH = (3.6, 4.8)  # metres
+CAR_WIDTH = (1.6, 1.85)  # metres, without the mirrors
+CAR_HEIGHT = (1.4, 1.6)  # metres
+
+
+def _car_paint(rng):
+    return _CAR_PAINTS[rng.choice(len(_CAR_PAINTS), p=_CAR_PAINT_WEIGHTS)]
+
+
 _BLACK_RUBBER = (0.05, 0.05, 0.05)
 
 
@@ -43,13 +57,13 @@ _BLACK_RUBBER = (0.05, 0.05, 0.05)
 
 
 def add_car(builder, pose, rng, raw=10, owner=-1):
-    length, width, height = rng.uniform(3.9, 4.8), rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.6)
-    paint = _CAR_PAINTS[rng.integers(len(_CAR_PAINTS))]
+    length, width, height = rng.uniform(*CAR_LENGTH), rng.uniform(*CAR_WIDTH), rng.uniform(*CAR_HEIGHT)
+    paint = _car_paint(rng)
     body_bottom, belt = 0.28, rng.uniform(0.82, 0.95)  # heights of the body's bottom and of the beltline
     builder.box(pose.point(0, 0, (body_bottom + belt) / 2), (length / 2, width / 2, (belt - body_bottom) / 2), pose.yaw,
                 raw, CAR_PAINT, paint, (), owner)
     cabin_length = length * rng.uniform(0.48, 0.58)
-    builder.box(pose.point(-0.06 * length, 0, (belt + height) / 2), (cabin_length / 2, width / 2 - 0.08, (height - belt) / 2),
+    builder.box(pose.point(-0.06 * length, 0, (belt + height) / 2), (cabin_length / 2, width / 2 - 0.14, (height - belt) / 2),
                 pose.yaw, raw, CAR_CABIN, paint, (), owner)
     for end in (-1, 1):  # bumpers
         builder.box(pose.point(end * (length / 2 + 0.04), 0, 0.42), (0.05, width / 2 - 0.04, 0.11), pose.yaw, raw, METAL,
@@ -70,7 +84,7 @@ def _add_wheels(builder, pose, axle_xs, track_y, radius, half_width, raw, owner)
 
 def add_truck(builder, pose, rng, owner=-1):
     length = rng.uniform(7.0, 10.0)
-    cab_paint = _CAR_PAINTS[rng.integers(len(_CAR_PAINTS))]
+    cab_paint = _car_paint(rng)
     cargo_color = ((0.85, 0.85, 0.83), (0.6, 0.62, 0.65), (0.15, 0.3, 0.6), (0.7, 0.2, 0.1))[rng.integers(4)]
     builder.box(pose.point(length / 2 - 1.1, 0, 1.7), (1.1, 1.22, 1.2), pose.yaw, 18, CAR_CABIN, cab_paint, (1.0,), owner)
     builder.box(pose.point(length / 2 - 1.1, 0, 0.75), (1.15, 1.22, 0.3), pose.yaw, 18, CAR_PAINT, cab_paint, (), owner)
@@ -137,7 +151,7 @@ def add_bicycle(builder, pose, rng, raw=11, owner=-1):
 
 
 def add_motorcycle(builder, pose, rng, raw=15, owner=-1):
-    color = _CAR_PAINTS[rng.integers(len(_CAR_PAINTS))]
+    color = _car_paint(rng)
     for x in (-0.7, 0.7):
         builder.ellipsoid(pose.point(x, 0, 0.31), (0.31, 0.06, 0.31), pose.yaw, raw, TIRE, _BLACK_RUBBER, (), owner)
     builder.box(pose.point(0.0, 0, 0.66), (0.6, 0.17, 0.2), pose.yaw, raw, CAR_PAINT, color, (), owner)
@@ -148,32 +162,68 @@ def add_motorcycle(builder, pose, rng, raw=15, owner=-1):
 # Vegetation and street furniture
 
 
-def add_tree(builder, pose, rng, raw_crown=70, big=1.0):
-    crown_radius = rng.uniform(1.5, 3.0) * big
-    trunk_radius = rng.uniform(0.1, 0.2) * (0.7 + 0.3 * big)
-    trunk_height = rng.uniform(2.0, 3.5)  # up to the crown's bottom, roughly
-    crown_z = trunk_height + crown_radius * rng.uniform(0.7, 0.9)
-    bark = (0.26, 0.19, 0.13) if rng.random() < 0.7 else (0.42, 0.4, 0.36)
-    builder.cylinder(pose.point(0, 0, crown_z / 2), trunk_radius, crown_z / 2, 71, BARK, bark)
-    leaf_color = np.array((0.17, 0.3, 0.08)) * rng.uniform(0.8, 1.2, 3)
-    builder.ellipsoid(pose.point(0, 0, crown_z),
-                      (crown_radius, crown_radius * rng.uniform(0.85, 1.1), crown_radius * rng.uniform(0.8, 1.15)),
-                      rng.uniform(0, math.pi), raw_crown, FOLIAGE, leaf_color)
-    for _ in range(rng.integers(0, 3)):  # side lobes of the crown
+# Street trees of KITTI sequence 00 (suburban Karlsruhe), as its images and labelled scans
+# show them: a clear trunk of 2.5-4 m, then a forked, irregular crown 4-7 m across whose
+# top lies 7-11 m above the road (mostly above the 6.1 m top of the SSC grid).
+TREE_CLEAR_TRUNK = (2.5, 4.0)  # metres from the ground to the crown's bottom
+TREE_CROWN_RADIUS = (2.0, 3.5)  # metres, horizontal radius of the whole crown
+TREE_CROWN_TOP = (7.0, 11.0)  # metres above the ground
+# Foliage albedo: KITTI's crowns and planted beds are dark, slightly olive greens.
+_LEAF_GREEN = (0.12, 0.21, 0.06)
+
+
+def add_tree(builder, pose, rng, big=1.0):
+    """A street tree: a trunk forking into two or three stems, under a crown of several
+    overlapping leaf lobes (an irregular silhouette, not one ball); `big` scales it."""
+    clear = rng.uniform(*TREE_CLEAR_TRUNK) * (0.6 + 0.4 * big)
+    crown_radius = rng.uniform(*TREE_CROWN_RADIUS) * big
+    top = max(rng.uniform(*TREE_CROWN_TOP) * (0.5 + 0.5 * big), clear + 1.6 * crown_radius)
+    crown_half_height = 0.5 * (top - clear)
+    crown_z = clear + crown_half_height
+    trunk_radius = rng.uniform(0.12, 0.22) * (0.7 + 0.3 * big)
+    bark = (0.26, 0.21, 0.16) if rng.random() < 0.6 else (0.4, 0.38, 0.34)
+    fork_z = clear + rng.uniform(0.0, 0.3) * crown_half_height  # the stems fork inside the crown
+    builder.cylinder(pose.point(0, 0, fork_z / 2), trunk_radius, fork_z / 2, 71, BARK, bark)
+    for k in range(int(rng.integers(2, 4))):  # stems from the fork up into the crown
         angle = rng.uniform(0, 2 * math.pi)
-        lobe_radius = crown_radius * rng.uniform(0.5, 0.75)
-        builder.ellipsoid(pose.point(math.cos(angle) * crown_radius * 0.6, math.sin(angle) * crown_radius * 0.6,
-                                     crown_z + rng.uniform(-0.4, 0.6) * crown_radius),
-                          (lobe_radius, lobe_radius, lobe_radius * 0.9), angle, raw_crown, FOLIAGE,
-                          leaf_color * rng.uniform(0.85, 1.15))
+        reach = crown_radius * rng.uniform(0.15, 0.3)
+        stem_top = crown_z + rng.uniform(-0.3, 0.3) * crown_half_height
+        builder.cylinder(pose.point(math.cos(angle) * reach * 0.5, math.sin(angle) * reach * 0.5, 0.5 * (fork_z + stem_top)),
+                         trunk_radius * rng.uniform(0.5, 0.7), 0.5 * (stem_top - fork_z) + 0.1, 71, BARK, bark)
+    leaf_color = np.array(_LEAF_GREEN) * rng.uniform(0.8, 1.25, 3)
+    builder.ellipsoid(pose.point(0, 0, crown_z + 0.15 * crown_half_height),
+                      (crown_radius * 0.65, crown_radius * 0.6, crown_half_height * 0.7), rng.uniform(0, math.pi), 70,
+                      FOLIAGE, leaf_color)
+    for _ in range(int(rng.integers(4, 7))):  # lobes around the core, some hanging low
+        angle = rng.uniform(0, 2 * math.pi)
+        out = crown_radius * rng.uniform(0.35, 0.65)
+        lobe_radius = crown_radius * rng.uniform(0.35, 0.55)
+        lobe_z = crown_z + rng.uniform(-0.55, 0.6) * crown_half_height
+        builder.ellipsoid(pose.point(math.cos(angle) * out, math.sin(angle) * out, lobe_z),
+                          (lobe_radius, lobe_radius * rng.uniform(0.7, 1.0), lobe_radius * rng.uniform(0.6, 0.9)), angle, 70,
+                          FOLIAGE, leaf_color * rng.uniform(0.8, 1.2))
 
 
 def add_bush(builder, pose, rng):
     radius_xy = rng.uniform(0.5, 1.3)
     radius_z = rng.uniform(0.45, 0.9)
-    leaf_color = np.array((0.16, 0.27, 0.08)) * rng.uniform(0.75, 1.2, 3)
+    leaf_color = np.array(_LEAF_GREEN) * rng.uniform(0.8, 1.25, 3)
     builder.ellipsoid(pose.point(0, 0, radius_z * 0.75), (radius_xy, radius_xy * rng.uniform(0.7, 1.0), radius_z), pose.yaw,
                       70, FOLIAGE, leaf_color)
+
+
+def add_shrub_bed(builder, pose, length, width, height, rng):
+    """A planted bed of low shrubs or ground cover, `length` x `width` (local x, y) metres
+    and about `height` tall, with a few mounds that break its flat top."""
+    leaf_color = np.array(_LEAF_GREEN) * rng.uniform(0.85, 1.3, 3)
+    builder.box(pose.point(0, 0, height / 2), (length / 2, width / 2, height / 2), pose.yaw, 70, FOLIAGE, leaf_color)
+    x = -length / 2 + rng.uniform(0.3, 2.0)
+    while x < length / 2 - 0.3:
+        radius = min(rng.uniform(0.4, 0.9), width / 2 + 0.1)
+        builder.ellipsoid(pose.point(x, rng.uniform(-0.2, 0.2) * width, height * 0.9),
+                          (radius * rng.uniform(1.0, 1.6), radius, height * rng.uniform(0.35, 0.8)), pose.yaw, 70, FOLIAGE,
+                          leaf_color * rng.uniform(0.85, 1.15))
+        x += rng.uniform(1.0, 3.0)
 
 
 def add_lamp(builder, pose, rng, side):
@@ -211,7 +261,8 @@ def add_traffic_light(builder, pose):
 # Buildings
 
 _BRICKS = ((0.45, 0.2, 0.14), (0.52, 0.27, 0.18), (0.38, 0.17, 0.13), (0.62, 0.48, 0.32), (0.5, 0.35, 0.28))
-_PLASTERS = ((0.82, 0.78, 0.68), (0.85, 0.85, 0.82), (0.8, 0.72, 0.52), (0.78, 0.62, 0.58), (0.7, 0.72, 0.72),
+# Plaster colours; the first three (white and cream) repeat the look of sequence 00's houses.
+_PLASTERS = ((0.9, 0.89, 0.86), (0.88, 0.86, 0.8), (0.85, 0.85, 0.82), (0.82, 0.78, 0.68), (0.8, 0.72, 0.52), (0.78, 0.62, 0.58), (0.7, 0.72, 0.72),
              (0.62, 0.7, 0.75), (0.76, 0.74, 0.6))
 _CONCRETES = ((0.55, 0.55, 0.53), (0.62, 0.6, 0.57), (0.45, 0.46, 0.47))
 
@@ -224,11 +275,14 @@ def _facade(rng, kind):
     """
     draw = rng.random()
     if kind == "suburban":
-        material = PLASTER if draw < 0.65 else BRICK
+        material = PLASTER if draw < 0.85 else BRICK
     else:
-        material = BRICK if draw < 0.4 else (PLASTER if draw < 0.85 else CONCRETE)
+        material = BRICK if draw < 0.3 else (PLASTER if draw < 0.85 else CONCRETE)
     palette = {BRICK: _BRICKS, PLASTER: _PLASTERS, CONCRETE: _CONCRETES}[material]
-    color = np.array(palette[rng.integers(len(palette))]) * rng.uniform(0.9, 1.1, 3)
+    pick = rng.integers(len(palette))
+    if material == PLASTER and rng.random() < 0.5:  # half the plaster walls white or cream
+        pick = rng.integers(3)
+    color = np.array(palette[pick]) * rng.uniform(0.93, 1.07, 3)
     floor_height = rng.uniform(2.8, 3.3)
     ground_height = rng.uniform(3.2, 4.2) if kind == "urban" else floor_height
     params = (rng.uniform(2.3, 3.4), rng.uniform(0.9, 1.4), rng.uniform(1.2, 1.6), floor_height, ground_height,

@@ -16,8 +16,10 @@ from voxformer_edu.synth.scene import Scene
 
 __all__ = ["sky_radiance", "render_frame"]
 
-_SUN_IRRADIANCE = np.array((2.3, 2.15, 1.9), np.float32)  # sun irradiance on a surface facing it
-_SKY_IRRADIANCE = np.array((0.2, 0.23, 0.29), np.float32)  # sky light on an upward surface
+# KITTI's sequences were driven in bright sunshine: sunlit walls near saturation, deep
+# shadows, a sky that is white at the horizon and blue overhead.
+_SUN_IRRADIANCE = np.array((3.0, 2.85, 2.6), np.float32)  # sun irradiance on a surface facing it
+_SKY_IRRADIANCE = np.array((0.16, 0.19, 0.26), np.float32)  # sky light on an upward surface
 _GROUND_BOUNCE = np.array((0.06, 0.055, 0.05), np.float32)  # light bounced off the ground
 _HAZE_COLOR = np.array((1.25, 1.3, 1.38), np.float32)
 _FAR_PLANE_DEPTH = 1000.0  # metres; the ground plane beyond the scene ends here
@@ -32,8 +34,8 @@ def sky_radiance(directions, sun, look):
     """Sky radiance (K, 3) seen along unit directions (K, 3); below the horizon: ground."""
     dz = directions[:, 2]
     t = np.clip(dz, 0, 1)[:, None]
-    w = 1 - (1 - t) ** 3
-    color = np.array((1.35, 1.4, 1.5), np.float32) * (1 - w) + np.array((0.42, 0.62, 1.05), np.float32) * w
+    w = 1 - (1 - t) ** 8
+    color = np.array((1.5, 1.6, 1.75), np.float32) * (1 - w) + np.array((0.0, 0.22, 1.0), np.float32) * w
     up = dz > 0.02
     if np.any(up):  # clouds on a plane above the camera
         dz_up = np.maximum(dz[up], 0.02)
@@ -308,7 +310,7 @@ def _render_camera(scene, primitives, frame, key, cfg, shadow_maps):
         radiance[ground] = ground_albedo * (_SKY_IRRADIANCE + _SUN_IRRADIANCE * np.float32(max(scene.sun[2], 0)))
         distance = np.concatenate([distance, ground_distance])
         hit = np.concatenate([hit, ground])
-    haze = 1 - np.exp(-distance / (700.0 / scene.look["haze"]))
+    haze = 1 - np.exp(-distance / (1800.0 / scene.look["haze"]))
     radiance[hit] = mix(radiance[hit], _HAZE_COLOR, haze.astype(np.float32))
     depth = np.where(flat_id != -1, flat_t, 0).astype(np.float32).reshape(H, W)  # (H, W)
     return radiance.reshape(H, W, 3), depth  # (H, W, 3)

@@ -14,6 +14,13 @@ from voxformer_edu.synth.primitives import PrimitiveBuilder, Primitives, empty_p
 
 __all__ = ["Scene", "make_scene"]
 
+SIDEWALK_WIDTH = (1.8, 3.4)  # metres; sequence 00's suburban walkways are narrow, about 2-3 m
+# Sequence 00 is a two-way residential street, one lane each way with cars parked at both
+# kerbs; in its two labelled scans the asphalt is about 7.2 m wide (y from -1.9 to 5.3 m).
+# A few streets get two lanes each way, for variety.
+TWO_LANE_SHARE = 0.1
+VERGE_SHARE = 0.3  # share of street sides with a grass strip at the kerb (sequence 00 has none: trees stand in the walkway)
+
 
 class Scene:
     """One synthetic driving sequence.
@@ -103,11 +110,11 @@ def make_scene(seed: int, sequence_id: int, n_frames: int, config: SynthConfig |
 
     # 1. cross-section and ego lane
     rng = stream(101)
-    lanes = 1 if rng.random() < 0.7 else 2
+    lanes = 2 if rng.random() < TWO_LANE_SHARE else 1
     street = Street(
         lane_width=rng.uniform(3.0, 3.6), lanes=lanes, strip_width=rng.uniform(2.1, 2.5),
-        sidewalk=(rng.uniform(2.4, 4.0), rng.uniform(2.4, 4.0)),
-        verge=tuple(rng.uniform(1.0, 2.0) if rng.random() < 0.3 else 0.0 for _ in range(2)),
+        sidewalk=(rng.uniform(*SIDEWALK_WIDTH), rng.uniform(*SIDEWALK_WIDTH)),
+        verge=tuple(rng.uniform(1.2, 2.5) if rng.random() < VERGE_SHARE else 0.0 for _ in range(2)),
         kerb_height=rng.uniform(0.12, 0.16),
         terrain_height=0.0, line_style=int(rng.choice(3, p=(0.35, 0.35, 0.3))), edge_lines=bool(rng.random() < 0.6),
         bays=bool(rng.random() < 0.5),
@@ -166,6 +173,6 @@ def make_scene(seed: int, sequence_id: int, n_frames: int, config: SynthConfig |
         "gain": 1.0 + rng.uniform(-cfg.gain_spread, cfg.gain_spread),
         "exposure": rng.uniform(0.9, 1.1),
         "haze": rng.uniform(0.8, 1.2),
-        "clouds": rng.uniform(0.0, 1.0),
+        "clouds": rng.uniform(0.0, 0.6),  # KITTI was recorded on clear, sunny days
     }
     return Scene(seed, sequence_id, n_frames, static, movers, tracks, road, poses, sun, look)
