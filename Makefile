@@ -19,7 +19,7 @@ CHECK_PYTHON := import sys; v = sys.version_info; sys.exit(0 if v >= (3, 10) els
 	f"{sys.executable} is Python {v.major}.{v.minor}; voxformer_edu needs Python 3.10 or newer: \
 run make with PYTHON=python3.11 (or any python >= 3.10) after removing $(VENV)")
 
-.PHONY: demo test lab install clean
+.PHONY: demo test lab student install clean
 
 install: $(STAMP)
 
@@ -30,7 +30,7 @@ $(STAMP): pyproject.toml
 	@if [ -x $(BIN)/python ] && ! $(BIN)/python -c '$(CHECK_PYTHON)'; then exit 1; fi
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet $(TORCH_SPEC)
-	$(BIN)/python -m pip install --quiet -e ".[notebooks,test]"
+	$(BIN)/python -m pip install --quiet -e ".[notebooks,test,teaching]"
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -39,8 +39,13 @@ demo: $(STAMP)
 lab: $(STAMP)
 	$(BIN)/jupyter lab notebooks
 
+# The student notebooks: student/NN_*.ipynb, the masters with every exercise's solution replaced by a stub and
+# all outputs cleared (nbgrader's ClearSolutions and ClearOutput; see scripts/make_student.py). Generated, not committed.
+student: $(STAMP)
+	$(BIN)/python scripts/make_student.py --src notebooks --out student
+
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests notebooks --nbval --nbval-sanitize-with notebooks/sanitize.cfg
 
 clean:
-	rm -rf $(VENV) outputs
+	rm -rf $(VENV) outputs student

@@ -360,3 +360,133 @@ def test_occupancy_by_truth():
     assert viz.occupancy_by_truth(occupied, target).reshape(-1).tolist() == [9, 255, 255, 0]
     with pytest.raises(ValueError, match="shape"):
         viz.occupancy_by_truth(occupied, target[..., :3])
+
+
+# ----------------------------------------------------------------------------------------
+# What the benchmark scores, legends, column shares, the blueprint
+
+
+def test_bev_image_observed_draws_unscored_columns_faint_or_off():
+    g = small_grid()
+    observed = np.ones(g.shape, dtype=bool)
+    observed[2, 5, 2] = False  # the car on top of column (2, 5) is not scored: the road below shows
+    observed[N - 1, N - 1, :] = False  # the far-left road column is not scored at all
+    img = viz.bev_image(g, observed=observed)
+    np.testing.assert_array_equal(img[N - 1 - 2, N - 1 - 5], kitti.CLASS_COLORS[ROAD])
+    faint = np.round(viz.FAINT * kitti.CLASS_COLORS[ROAD] + (1 - viz.FAINT) * np.array(viz.BACKGROUND_COLOR))
+    np.testing.assert_array_equal(img[0, 0], faint.astype(np.uint8))
+    off = viz.bev_image(g, observed=observed, unobserved="off")
+    np.testing.assert_array_equal(off[0, 0], viz.BACKGROUND_COLOR)
+    np.testing.assert_array_equal(off[N - 1 - 2, N - 1 - 5], kitti.CLASS_COLORS[ROAD])
+    np.testing.assert_array_equal(viz.bev_image(g, observed=np.ones(g.shape, bool)), viz.bev_image(g))
+
+
+def test_side_image_observed_off_skips_unscored_voxels():
+    g = small_grid()
+    observed = g != CAR  # the car (x=2, y=5, z=2) unscored: the side view shows nothing there
+    img = viz.side_image(g, observed=observed, unobserved="off")
+    np.testing.assert_array_equal(img[4 - 1 - 2, 2], viz.BACKGROUND_COLOR)
+    np.testing.assert_array_equal(viz.side_image(g)[4 - 1 - 2, 2], kitti.CLASS_COLORS[CAR])
+
+
+def test_observed_must_match_the_grid():
+    with pytest.raises(ValueError, match="observed"):
+        viz.bev_image(small_grid(), observed=np.ones((N, N, 3), bool))
+    with pytest.raises(ValueError, match="unobserved"):
+        viz.bev_image(small_grid(), observed=np.ones((N, N, 4), bool), unobserved="grey")
+
+
+def test_observed_only_empties_the_unscored_voxels():
+    g = small_grid()
+    target = np.zeros_like(g)
+    target[2, 5, 2] = kitti.IGNORE
+    scored = voxels.observed_only(g, target)
+    assert scored[2, 5, 2] == 0 and scored[2, 5, 0] == ROAD and scored.dtype == g.dtype
+    assert not voxels.observed_only(g > 0, target)[2, 5, 2]
+
+
+def test_bev_share_image_is_the_column_share():
+    mask = np.zeros((N, N, 4), dtype=bool)
+    mask[3, 7, :3] = True
+    share = viz.bev_share_image(mask)
+    assert share.shape == (N, N) and share[N - 1 - 3, N - 1 - 7] == 0.75 and share.sum() == 0.75
+    ax = viz.bev_share(mask, title="t")
+    assert ax.get_images()[0].get_clim() == (0.0, 1.0)
+    with pytest.raises(ValueError, match="bool"):
+        viz.bev_share_image(mask.astype(np.uint8))
+
+
+def _legend_labels(ax):
+    legend = ax.get_legend()
+    return [] if legend is None else [t.get_text() for t in legend.get_texts()]
+
+
+def test_class_views_carry_a_legend_of_the_classes_drawn():
+    g = small_grid()
+    assert _legend_labels(viz.bev(g)) == ["car", "road", "vegetation", "ignored"]
+    assert _legend_labels(viz.bev(g, hide_ignored=True)) == ["car", "road", "vegetation"]
+    assert _legend_labels(viz.side_view(g, legend={255: "empty in the truth"}))[-1] == "empty in the truth"
+    assert _legend_labels(viz.bev(g, legend=False)) == []
+    assert _legend_labels(viz.bev(g > 0)) == []  # a bool grid has no classes
+    observed = g != CAR
+    assert _legend_labels(viz.bev(g, observed=observed, unobserved="off")) == ["road", "vegetation", "ignored"]
+    assert _legend_labels(viz.bev(g, observed=observed))[-1] == viz.UNOBSERVED_LABEL
+    fig = plt.figure()
+    ax = viz.voxels_3d(g, ax=fig.add_subplot(projection="3d"), hide_ignored=True, observed=observed)
+    assert _legend_labels(ax) == ["car", "road", "vegetation", viz.UNOBSERVED_LABEL]
+
+
+def test_voxels_3d_observed_off_leaves_unscored_voxels_out():
+    g = small_grid()
+    fig = plt.figure()
+    ax = viz.voxels_3d(g, ax=fig.add_subplot(projection="3d"), hide_ignored=True, observed=g != CAR, unobserved="off")
+    assert sum(len(c.get_offsets()) for c in ax.collections) == 4  # 5 drawn voxels less the car
+
+
+def test_class_iou_bars_legend_swatch_is_not_a_class_colour():
+    ax = viz.class_iou_bars(np.full(20, 0.5), reference=np.full(19, 0.4))
+    swatch = ax.get_legend().legend_handles[0].get_facecolor()
+    assert tuple(np.round(np.array(swatch[:3]) * 255)) == (255, 255, 255)
+
+
+def test_blueprint_is_stored_in_the_recording(tmp_path, calib):
+    path = tmp_path / "bp.rrd"
+    layout = record.blueprint({"prediction": ["world/prediction", "world/errors"], "ground truth": ["world/ground_truth"]},
+                              camera="world/camera", hidden=["world/errors", "world/camera/image/attention"])
+    image = np.zeros((kitti.IMAGE_CROP[0], kitti.IMAGE_CROP[1], 3), np.uint8)
+    with record.Recorder(path, blueprint=layout) as rec:
+        rec.log_camera("world/camera", image, calib["P2"], calib["Tr"])
+        rec.log_image_points("world/camera/image/attention", np.array([[10.0, 20.0]]))
+        rec.log_voxels("world/prediction", small_grid())
+        rec.log_voxels("world/ground_truth", small_grid())
+    views = {v["name"]: v for v in record.read_blueprint(path)}
+    assert set(views) == {"prediction", "ground truth", "camera image"}
+    assert views["prediction"]["kind"] == "3D" and views["camera image"]["kind"] == "2D"
+    assert "+ world/prediction/**" in views["prediction"]["contents"]
+    assert "+ world/ground_truth/**" not in views["prediction"]["contents"]
+    assert "+ world/camera/image/**" in views["ground truth"]["contents"]
+    assert views["prediction"]["hidden"] == ["world/errors"] and views["ground truth"]["hidden"] == []
+    assert views["camera image"]["origin"] == "world/camera"
+    assert views["camera image"]["hidden"] == ["world/camera/image/attention"]
+    assert "world/prediction" in record.read_entities(path)  # the blueprint is not among the entities
+
+
+def test_recording_without_a_blueprint_gets_the_default_one(tmp_path):
+    path = tmp_path / "plain.rrd"
+    with record.Recorder(path) as rec:
+        rec.log_voxels("world/prediction", small_grid())
+    assert [(v["name"], v["kind"]) for v in record.read_blueprint(path)] == [("scene", "3D")]
+    with pytest.raises(ValueError, match="at least one"):
+        record.blueprint({})
+
+
+def test_show_builds_an_offline_viewer_widget(tmp_path, monkeypatch):
+    pytest.importorskip("rerun_notebook")
+    path = tmp_path / "v.rrd"
+    with record.Recorder(path) as rec:
+        rec.log_voxels("world/prediction", small_grid())
+    widget = rec.show(height=300)
+    assert "app.rerun.io" not in str(widget._esm)  # the viewer comes from the package, not the internet
+    assert widget._height == 300
+    with pytest.raises(FileNotFoundError):
+        record.show(tmp_path / "missing.rrd")

@@ -1,7 +1,8 @@
 """Rerun recordings of every intermediate 3D state (rerun-sdk 0.41), for demos and teaching.
 
-A `Recorder` writes one `.rrd` file that the Rerun viewer opens (`rerun scene.rrd`); it
-never starts or connects to a viewer itself. Everything lives under the entity "world",
+A `Recorder` writes one `.rrd` file that the Rerun viewer opens (`rerun scene.rrd`, the viewer
+of the same rerun-sdk 0.41, or the one `rerun-notebook` 0.41 bundles: `show` puts it in a
+notebook cell, offline); it never starts or connects to a viewer process itself. Everything lives under the entity "world",
 which is the LiDAR frame with Z up (x forward, y left, z up; metres), the frame of the SSC
 grid. Entity paths are the caller's choice; a typical set is::
 
@@ -18,7 +19,13 @@ setup is static; everything else is stamped on the "frame" sequence timeline
 (`Recorder.set_frame`), the only timeline of the file (rerun's wall-clock "log_time" is
 switched off).
 
-`read_entities` reads a file back with `rerun.chunk.RrdReader` to check what it holds.
+Every file carries a blueprint, the viewer's layout: `blueprint` builds one (3D views side by
+side, e.g. prediction | ground truth, the camera image with whatever is logged on it below,
+and entities that are there but switched off by default); a Recorder without one gets a
+single 3D view of everything plus the camera image.
+
+`read_entities` reads a file back with `rerun.chunk.RrdReader` to check what it holds, and
+`read_blueprint` the views of its blueprint.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from voxformer_edu.geometry import split_projection
@@ -35,9 +43,15 @@ from voxformer_edu.grid import VoxelGrid
 from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES
 from voxformer_edu.voxels import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, grid_of, occupied_voxels
 
-__all__ = ["WORLD", "class_annotations", "Recorder", "read_entities"]
+__all__ = ["WORLD", "NOTEBOOK_ASSET_VARIABLE", "class_annotations", "blueprint", "Recorder", "show", "read_entities",
+           "read_blueprint"]
 
 WORLD = "world"  # root entity: the LiDAR frame, Z up
+# rerun-notebook loads its viewer from app.rerun.io unless told otherwise; "serve-local" serves the
+# copy bundled in the package from the kernel's machine (offline). rerun-notebook reads the variable
+# once, when first imported, so it is set (unless set already) when this module is imported.
+NOTEBOOK_ASSET_VARIABLE = "RERUN_NOTEBOOK_ASSET"
+os.environ.setdefault(NOTEBOOK_ASSET_VARIABLE, "serve-local")
 
 
 def class_annotations() -> rr.AnnotationContext:
@@ -46,6 +60,47 @@ def class_annotations() -> rr.AnnotationContext:
              for c in range(N_CLASSES)]
     infos.append(rr.AnnotationInfo(id=IGNORE, label="ignored", color=IGNORED_COLOR))
     return rr.AnnotationContext(infos)
+
+
+def blueprint(views: dict[str, list[str]], camera: str | None = None, hidden=(),
+              image_entities=("image",)) -> rrb.Blueprint:
+    """The viewer layout of a recording: 3D views side by side, the camera image below.
+
+    Args:
+        views: mapping from a view's title to the entity paths it shows (each with
+            everything below it), e.g. {"prediction": ["world/prediction"], "ground truth":
+            ["world/ground_truth"]}; one 3D view per entry, left to right, all in the
+            "world" frame (Z up).
+        camera: entity path of a camera logged with `Recorder.log_camera` (e.g.
+            "world/camera"), or None. Its frustum and image are drawn in every 3D view, and a
+            2D view below them shows the image with what is logged on it (e.g. attention
+            samples at "world/camera/image/attention"); the depth image is left out.
+        hidden: entity paths that stay in the views but start switched off (tick them on in
+            the viewer's blueprint panel), e.g. the unscored part of a prediction.
+        image_entities: the camera's children shown in its 2D view and 3D frustum.
+
+    Returns:
+        a `rerun.blueprint.Blueprint` (pass it to `Recorder(..., blueprint=...)`).
+    """
+    if not views:
+        raise ValueError("blueprint needs at least one 3D view: views maps a title to entity paths")
+    camera_parts = [] if camera is None else [f"+ {camera}"] + [f"+ {camera}/{c}/**" for c in image_entities]
+    overrides = {path: rrb.EntityBehavior(visible=False) for path in hidden}
+    spatial = []
+    for name, entities in views.items():
+        if isinstance(entities, str):
+            raise ValueError(f"views[{name!r}] must be a list of entity paths, got the string {entities!r}")
+        contents = [f"+ {WORLD}"] + [f"+ {e}/**" for e in entities] + camera_parts
+        spatial.append(rrb.Spatial3DView(origin=WORLD, contents=contents, name=name,
+                                         overrides={p: o for p, o in overrides.items()
+                                                    if any(p == e or p.startswith(e + "/") for e in entities)}))
+    top = rrb.Horizontal(*spatial) if len(spatial) > 1 else spatial[0]
+    if camera is None:
+        return rrb.Blueprint(top, collapse_panels=True)
+    image = rrb.Spatial2DView(origin=camera, contents=[f"+ $origin/{c}/**" for c in image_entities],
+                              name="camera image",
+                              overrides={p: o for p, o in overrides.items() if p.startswith(camera + "/")})
+    return rrb.Blueprint(rrb.Vertical(top, image, row_shares=[3, 2]), collapse_panels=True)
 
 
 class Recorder:
@@ -62,10 +117,15 @@ class Recorder:
     Args:
         path: the `.rrd` file to write (its folder is created; an existing file is replaced).
         application_id: the application id the viewer groups recordings by.
+        blueprint: the viewer layout stored in the file (`blueprint(...)`); None: one 3D view
+            of "world" and, when a camera was logged, its image below (sent on `close`).
     """
 
-    def __init__(self, path: str | os.PathLike, application_id: str = "voxformer_edu"):
+    def __init__(self, path: str | os.PathLike, application_id: str = "voxformer_edu",
+                 blueprint: rrb.Blueprint | None = None):
         self.path = Path(path)
+        self._blueprint = blueprint
+        self._cameras: list[str] = []
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream = rr.RecordingStream(application_id)
         self._stream.set_log_time_enabled(False)  # the "frame" timeline is the only clock
@@ -117,6 +177,8 @@ class Recorder:
         if Tr.shape != (4, 4):
             raise ValueError(f"Tr must be a (4, 4) LiDAR -> camera-0 transform, got shape {Tr.shape}")
         H, W = image.shape[:2]
+        if entity not in self._cameras:
+            self._cameras.append(entity)
         K, t = split_projection(P2)
         cam2_from_lidar = Tr.copy()
         cam2_from_lidar[:3, 3] += t
@@ -211,12 +273,98 @@ class Recorder:
                                      colors=colors, fill_mode="solid"))
 
     def close(self) -> None:
-        """Flush everything and close the file (also done on leaving a `with` block)."""
+        """Write the blueprint, flush everything and close the file (also done on leaving a `with` block)."""
         if self._closed:
             return
+        layout = self._blueprint
+        if layout is None:
+            layout = blueprint({"scene": [WORLD]}, camera=self._cameras[0] if self._cameras else None)
+        self._stream.send_blueprint(layout)
         self._stream.flush()
         self._stream.disconnect()
         self._closed = True
+
+
+    def show(self, width: int | str = "auto", height: int = 560):
+        """`show(self.path, ...)`: the closed recording in a viewer inside the notebook cell."""
+        if not self._closed:
+            raise RuntimeError(f"Recorder({self.path}) is still open: show it after the `with` block (or close())")
+        return show(self.path, width=width, height=height)
+
+
+def show(path: str | os.PathLike, width: int | str = "auto", height: int = 560):
+    """A Rerun viewer inside a notebook cell, showing a saved recording with its blueprint.
+
+    Uses the viewer that `rerun-notebook` bundles (same version as rerun-sdk, 0.41), served
+    from the kernel's own machine, so it works offline: unless RERUN_NOTEBOOK_ASSET is set
+    already, importing this module sets it to "serve-local" (rerun-notebook reads it once, on
+    its first import, so import `record` first). The
+    recording's bytes are sent to the widget when the notebook's front end opens it; make it
+    the last expression of a cell (or `display` it). Outside a notebook front end (nbconvert,
+    nbval) the widget is built and nothing is drawn.
+
+    Args:
+        path: a `.rrd` file written by `Recorder` (closed).
+        width: widget width in pixels, or "auto" (the cell's width).
+        height: widget height in pixels.
+
+    Returns:
+        the `rerun_notebook.Viewer` widget.
+
+    Raises:
+        FileNotFoundError: there is no such recording.
+        ImportError: rerun-notebook is not installed (`pip install -e ".[notebooks]"`).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such recording")
+    try:
+        from rerun_notebook import Viewer
+    except ImportError as e:
+        raise ImportError("record.show needs rerun-notebook (the notebooks extra: pip install -e \".[notebooks]\"); "
+                          f"without it, open the file with `rerun {path}`") from e
+    viewer = Viewer(width=width, height=height)
+    viewer.send_rrd(path.read_bytes())
+    return viewer
+
+
+def read_blueprint(path: str | os.PathLike) -> list[dict]:
+    """The views of a saved recording's blueprint, to check a layout.
+
+    Args:
+        path: a `.rrd` file written by `Recorder` (closed).
+
+    Returns:
+        one dict per view, in no particular order: "name" (its title), "kind" ("3D", "2D"),
+        "origin" (entity path), "contents" (the entity queries, e.g. "+ world/prediction/**")
+        and "hidden" (entity paths switched off by default in it).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such recording")
+    reader = RrdReader(path)
+    values: dict[str, dict[str, list]] = {}
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store):
+            batch = chunk.to_record_batch()
+            for i, field in enumerate(batch.schema):
+                meta = field.metadata or {}
+                if meta.get(b"rerun:kind") == b"data":
+                    rows = batch.column(i).to_pylist()
+                    values.setdefault(chunk.entity_path.lstrip("/"), {})[meta[b"rerun:component"].decode()] = rows[-1]
+    views = []
+    for entity, comps in values.items():
+        if "ViewBlueprint:class_identifier" not in comps:
+            continue
+        hidden = [e[len(entity) + len("/ViewContents/overrides/"):-len("/visualizers")]
+                  for e, c in values.items()
+                  if e.startswith(entity + "/ViewContents/overrides/") and c.get("EntityBehavior:visible") == [False]]
+        views.append({"name": (comps.get("ViewBlueprint:display_name") or [None])[0],
+                      "kind": comps["ViewBlueprint:class_identifier"][0],
+                      "origin": (comps.get("ViewBlueprint:space_origin") or [None])[0],
+                      "contents": values.get(entity + "/ViewContents", {}).get("ViewContents:query", []),
+                      "hidden": sorted(hidden)})
+    return views
 
 
 def read_entities(path: str | os.PathLike) -> dict[str, set[str]]:

@@ -12,9 +12,17 @@ z up), holding either train ids (0 empty, 1..19 classes, 255 ignored; colours fr
 that spans the SSC volume (51.2 x 51.2 x 6.4 m) works: 256 x 256 x 32 at 0.2 m, the
 128 x 128 x 16 query grid at 0.4 m, or smaller ones for tests; its voxel size is
 inferred from its shape unless given.
+
+What the benchmark scores: only voxels whose target is not 255 count. A prediction fills the
+whole volume, most of it never observed, while the ground truth is drawn without its 255
+voxels; pass `observed=target != 255` to a voxel view and the prediction is drawn in full
+only where it is scored, the rest faint (`unobserved="faint"`) or not at all ("off"). Every
+view of class ids carries a legend of the classes it shows (`legend=False` drops it).
 """
 
 from __future__ import annotations
+
+import math
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -25,11 +33,14 @@ from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES
 from voxformer_edu.voxels import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, drawn_voxels, grid_of, occupied_voxels
 
 __all__ = [
-    "BACKGROUND_COLOR", "show_image", "show_depth", "occupancy_by_truth", "bev_image", "side_image", "bev",
-    "side_view", "voxels_3d", "legend", "class_iou_bars", "error_vs_distance",
+    "BACKGROUND_COLOR", "FAINT", "show_image", "show_depth", "occupancy_by_truth", "bev_image", "side_image",
+    "bev_share_image", "bev", "bev_share", "side_view", "voxels_3d", "legend", "class_legend", "class_iou_bars",
+    "error_vs_distance",
 ]
 
 BACKGROUND_COLOR = (255, 255, 255)  # RGB of columns with nothing occupied
+FAINT = 0.25  # a faint voxel (not scored) keeps this share of its colour, the rest is the background
+UNOBSERVED_LABEL = "faint: not scored (never observed)"
 # Colour of every uint8 label value: train ids 0..19 and 255 (ignored); 20..254 never occur.
 _PALETTE = np.zeros((256, 3), dtype=np.uint8)
 _PALETTE[:N_CLASSES] = CLASS_COLORS
@@ -113,13 +124,31 @@ def show_depth(image, depth, ax=None, max_depth: float = 60.0, alpha: float = 0.
 # Voxel grids
 
 
-def _first_drawn_colour(grid, axis: int, from_end: bool, hide_ignored: bool, background) -> np.ndarray:
+def _faint(rgb, background) -> np.ndarray:
+    """`rgb` (..., 3) uint8 blended towards `background`, keeping the share FAINT of its colour."""
+    return np.round(FAINT * rgb + (1 - FAINT) * np.asarray(background, dtype=np.float64)).astype(np.uint8)
+
+
+def _check_observed(observed, shape, unobserved: str):
+    """`observed` as a bool array of `shape` (None passes), and `unobserved` checked."""
+    if unobserved not in ("faint", "off"):
+        raise ValueError(f'unobserved must be "faint" or "off", got {unobserved!r}')
+    if observed is None:
+        return None
+    observed = np.asarray(observed)
+    if observed.dtype != bool or observed.shape != shape:
+        raise ValueError(f"observed must be a bool mask of the grid's shape {shape} (e.g. target != 255), "
+                         f"got {observed.dtype} {observed.shape}")
+    return observed
+
+
+def _first_drawn_colour(grid, axis: int, from_end: bool, hide_ignored: bool, background, drawn=None) -> np.ndarray:
     """RGB of the first drawn voxel along `axis` (searching from the high end if `from_end`).
 
     Returns an array of the grid's shape without `axis`, plus a trailing 3; `background`
-    where no voxel along the axis is drawn.
+    where no voxel along the axis is drawn. `drawn` overrides the mask of drawn voxels.
     """
-    drawn = drawn_voxels(grid, hide_ignored)
+    drawn = drawn_voxels(grid, hide_ignored) if drawn is None else drawn
     if from_end:
         drawn = np.flip(drawn, axis)
     hit = drawn.any(axis)
@@ -132,6 +161,21 @@ def _first_drawn_colour(grid, axis: int, from_end: bool, hide_ignored: bool, bac
         label = np.take_along_axis(grid, np.expand_dims(pos, axis), axis).squeeze(axis)
         rgb = _PALETTE[label]
     rgb[~hit] = background
+    return rgb
+
+
+def _view_colours(grid, axis: int, from_end: bool, hide_ignored: bool, background, observed, unobserved) -> np.ndarray:
+    """`_first_drawn_colour` of the observed voxels; where a line of voxels has none, its
+    first unobserved drawn voxel, faint (or the background when `unobserved` is "off")."""
+    if observed is None:
+        return _first_drawn_colour(grid, axis, from_end, hide_ignored, background)
+    drawn = drawn_voxels(grid, hide_ignored)
+    rgb = _first_drawn_colour(grid, axis, from_end, hide_ignored, background, drawn & observed)
+    if unobserved == "faint":
+        rest = drawn & ~observed
+        empty = ~(drawn & observed).any(axis) & rest.any(axis)
+        rgb[empty] = _faint(_first_drawn_colour(grid, axis, from_end, hide_ignored, background, rest)[empty],
+                            background)
     return rgb
 
 
@@ -152,7 +196,8 @@ def occupancy_by_truth(occupied, target) -> np.ndarray:
     return np.where(occupied, np.where(target == 0, IGNORE, target), 0).astype(np.uint8)
 
 
-def bev_image(labels, hide_ignored: bool = False, background=BACKGROUND_COLOR) -> np.ndarray:
+def bev_image(labels, hide_ignored: bool = False, background=BACKGROUND_COLOR, observed=None,
+              unobserved: str = "faint") -> np.ndarray:
     """Bird's-eye view of a voxel grid: per (x, y) column, the colour of its highest voxel.
 
     The image is laid out as seen from above with the car looking up the page: x
@@ -166,16 +211,23 @@ def bev_image(labels, hide_ignored: bool = False, background=BACKGROUND_COLOR) -
         hide_ignored: treat 255 as empty, so the voxel below it shows; otherwise an ignored
             voxel on top is drawn in `IGNORED_COLOR`.
         background: (3,) RGB of columns with no drawn voxel.
+        observed: optional bool array of shape (X, Y, Z) giving the voxels the benchmark
+            scores (`target != 255`). Then a column shows its highest observed drawn voxel,
+            and a column with none shows its highest unobserved one faint (`FAINT` of its
+            colour over the background), or the background when `unobserved` is "off".
+        unobserved: "faint" or "off", used with `observed`.
 
     Returns:
         uint8 array of shape (X, Y, 3) giving RGB values.
     """
     grid = check_voxel_grid(labels)
-    top = _first_drawn_colour(grid, 2, True, hide_ignored, background)  # (X, Y, 3), highest z
+    observed = _check_observed(observed, grid.shape, unobserved)
+    top = _view_colours(grid, 2, True, hide_ignored, background, observed, unobserved)  # (X, Y, 3), highest z
     return np.ascontiguousarray(top[::-1, ::-1])  # (X, Y, 3): rows x descending, cols y descending
 
 
-def side_image(labels, hide_ignored: bool = False, background=BACKGROUND_COLOR) -> np.ndarray:
+def side_image(labels, hide_ignored: bool = False, background=BACKGROUND_COLOR, observed=None,
+               unobserved: str = "faint") -> np.ndarray:
     """Side view of a voxel grid, seen from the car's right (from -y, looking towards +y).
 
     x (forward) points right and z (up) points up: pixel (r, c) shows the first drawn
@@ -186,17 +238,43 @@ def side_image(labels, hide_ignored: bool = False, background=BACKGROUND_COLOR) 
             or booleans (occupied).
         hide_ignored: treat 255 as empty (otherwise drawn in `IGNORED_COLOR`).
         background: (3,) RGB of rows of voxels with nothing drawn.
+        observed: optional bool array of shape (X, Y, Z) giving the scored voxels, as in
+            `bev_image` (the first observed drawn voxel wins; faint or off otherwise).
+        unobserved: "faint" or "off", used with `observed`.
 
     Returns:
         uint8 array of shape (Z, X, 3) giving RGB values.
     """
     grid = check_voxel_grid(labels)
-    side = _first_drawn_colour(grid, 1, False, hide_ignored, background)  # (X, Z, 3), smallest y
+    observed = _check_observed(observed, grid.shape, unobserved)
+    side = _view_colours(grid, 1, False, hide_ignored, background, observed, unobserved)  # (X, Z, 3), smallest y
     return np.ascontiguousarray(side.transpose(1, 0, 2)[::-1])  # (Z, X, 3): rows z descending
 
 
-def bev(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | None = None, title: str | None = None):
-    """Draw `bev_image` with axis ticks in metres and a marker at the ego car.
+def _shown_classes(grid, hide_ignored: bool, observed, unobserved: str) -> list[int]:
+    """Train ids a view of `grid` draws (1..19, and 255 when drawn), in id order."""
+    if grid.dtype == bool:
+        return []
+    drawn = drawn_voxels(grid, hide_ignored)
+    if observed is not None and unobserved == "off":
+        drawn = drawn & observed
+    return [int(c) for c in np.unique(grid[drawn])]
+
+
+def _view_legend(ax, grid, hide_ignored, observed, unobserved, legend, rows: int):
+    """The legend of a voxel view: the classes it draws, and the faint entry when there is one."""
+    if legend is False or grid.dtype == bool:
+        return
+    labels = legend if isinstance(legend, dict) else {}
+    classes = _shown_classes(grid, hide_ignored, observed, unobserved)
+    faint = observed is not None and unobserved == "faint" and bool((drawn_voxels(grid, hide_ignored) & ~observed).any())
+    if classes or faint:
+        class_legend(ax, classes, labels=labels, faint=faint, rows=rows)
+
+
+def bev(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | None = None, title: str | None = None,
+        observed=None, unobserved: str = "faint", legend: bool | dict = True):
+    """Draw `bev_image` with axis ticks in metres, a marker at the ego car and a class legend.
 
     x (forward) points up the figure and y (left) points left; the ego car (the LiDAR
     origin) is the triangle at the bottom middle.
@@ -208,13 +286,20 @@ def bev(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | None = 
         hide_ignored: treat 255 as empty (otherwise drawn light grey).
         voxels: the `grid.VoxelGrid` of `labels`; None: the SSC volume at its shape.
         title: optional title.
+        observed: optional bool array of the grid's shape giving the voxels the benchmark
+            scores (`target != 255`): what lies outside is drawn faint or not at all.
+        unobserved: "faint" or "off", used with `observed`.
+        legend: for a grid of train ids, a legend of the classes drawn, right of the Axes;
+            a dict maps ids to other names (e.g. {255: "empty in the truth"}); False: none.
 
     Returns:
         the Axes.
     """
-    image = bev_image(labels, hide_ignored)
+    grid = check_voxel_grid(labels)
+    observed = _check_observed(observed, grid.shape, unobserved)
+    image = bev_image(grid, hide_ignored, observed=observed, unobserved=unobserved)
     X, Y = image.shape[:2]
-    voxels = grid_of(np.shape(labels)) if voxels is None else voxels
+    voxels = grid_of(grid.shape) if voxels is None else voxels
     size, (x0, y0, _) = voxels.voxel_size, voxels.origin
     ax = _axes(ax)
     # extent = (left, right, bottom, top): +y on the left, +x at the top.
@@ -224,11 +309,64 @@ def bev(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | None = 
     ax.set_ylabel("x (m, forward)")
     if title:
         ax.set_title(title)
+    _view_legend(ax, grid, hide_ignored, observed, unobserved, legend, rows=20)
     return ax
 
 
-def side_view(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | None = None, title: str | None = None):
-    """Draw `side_image` (x to the right, z up) with axis ticks in metres.
+def bev_share_image(mask) -> np.ndarray:
+    """Bird's-eye view of a bool grid as the share of each column's voxels that are set.
+
+    Laid out like `bev_image` (pixel (r, c) is column (x, y) = (X - 1 - r, Y - 1 - c)).
+
+    Args:
+        mask: bool array of shape (X, Y, Z), e.g. `.invalid` or M_out.
+
+    Returns:
+        float64 array of shape (X, Y) giving the share in [0, 1].
+    """
+    mask = np.asarray(mask)
+    if mask.ndim != 3 or mask.dtype != bool:
+        raise ValueError(f"mask must be a bool voxel grid of shape (X, Y, Z), got {mask.dtype} {mask.shape}")
+    return np.ascontiguousarray(mask.mean(axis=2)[::-1, ::-1])
+
+
+def bev_share(mask, ax=None, voxels: VoxelGrid | None = None, title: str | None = None,
+              label: str = "share of the column's voxels", cmap: str = "viridis"):
+    """Draw `bev_share_image` (0..1, with a colour bar) in metres, like `bev`.
+
+    Where `bev` of a bool grid paints every column with any voxel set in one grey (nearly the
+    whole volume for `.invalid` or M_out), this shows how much of each column is set.
+
+    Args:
+        mask: bool array of shape (X, Y, Z).
+        ax: Axes to draw on; None makes a new figure.
+        voxels: the `grid.VoxelGrid` of `mask`; None: the SSC volume at its shape.
+        title: optional title.
+        label: colour bar label.
+        cmap: matplotlib colour map (0 at its low end).
+
+    Returns:
+        the Axes.
+    """
+    share = bev_share_image(mask)
+    X, Y = share.shape
+    voxels = grid_of(np.shape(mask)) if voxels is None else voxels
+    size, (x0, y0, _) = voxels.voxel_size, voxels.origin
+    ax = _axes(ax)
+    shown = ax.imshow(share, extent=(y0 + Y * size, y0, x0, x0 + X * size), interpolation="nearest", cmap=cmap,
+                      vmin=0.0, vmax=1.0)
+    ax.figure.colorbar(shown, ax=ax, label=label, fraction=0.046, pad=0.04)
+    ax.plot([0.0], [0.0], marker="^", color="black", markersize=8, clip_on=False)
+    ax.set_xlabel("y (m, left)")
+    ax.set_ylabel("x (m, forward)")
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def side_view(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | None = None, title: str | None = None,
+              observed=None, unobserved: str = "faint", legend: bool | dict = True):
+    """Draw `side_image` (x to the right, z up) with axis ticks in metres and a class legend.
 
     Args:
         labels: array of shape (X, Y, Z) giving train ids (0 empty, 1..19, 255 ignored)
@@ -237,13 +375,18 @@ def side_view(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | N
         hide_ignored: treat 255 as empty (otherwise drawn light grey).
         voxels: the `grid.VoxelGrid` of `labels`; None: the SSC volume at its shape.
         title: optional title.
+        observed: optional bool mask of the scored voxels, as in `bev`.
+        unobserved: "faint" or "off", used with `observed`.
+        legend: as in `bev` (a short legend in several columns, right of the Axes).
 
     Returns:
         the Axes.
     """
-    image = side_image(labels, hide_ignored)
+    grid = check_voxel_grid(labels)
+    observed = _check_observed(observed, grid.shape, unobserved)
+    image = side_image(grid, hide_ignored, observed=observed, unobserved=unobserved)
     Z, X = image.shape[:2]
-    voxels = grid_of(np.shape(labels)) if voxels is None else voxels
+    voxels = grid_of(grid.shape) if voxels is None else voxels
     size, (x0, _, z0) = voxels.voxel_size, voxels.origin
     ax = _axes(ax)
     ax.imshow(image, extent=(x0, x0 + X * size, z0, z0 + Z * size), interpolation="nearest")
@@ -251,11 +394,12 @@ def side_view(labels, ax=None, hide_ignored: bool = False, voxels: VoxelGrid | N
     ax.set_ylabel("z (m, up)")
     if title:
         ax.set_title(title)
+    _view_legend(ax, grid, hide_ignored, observed, unobserved, legend, rows=4)
     return ax
 
 
 def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = False, voxels: VoxelGrid | None = None,
-              title: str | None = None):
+              title: str | None = None, observed=None, unobserved: str = "faint", legend: bool | dict = True):
     """3D scatter of the drawn voxels' centres in class colours, light enough for a notebook.
 
     When more than `max_voxels` voxels are drawn, an evenly spaced subset of them (in
@@ -269,6 +413,10 @@ def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = Fal
         hide_ignored: leave out voxels labelled 255 (otherwise drawn light grey).
         voxels: the `grid.VoxelGrid` of `labels`; None: the SSC volume at its shape.
         title: optional title.
+        observed: optional bool mask of the scored voxels, as in `bev`: the others are drawn
+            faint (their colour blended towards white, smaller) or left out ("off").
+        unobserved: "faint" or "off", used with `observed`.
+        legend: as in `bev`.
 
     Returns:
         the 3D Axes.
@@ -278,15 +426,25 @@ def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = Fal
     if ax is not None and ax.name != "3d":
         raise ValueError("voxels_3d needs a 3D Axes: make it with projection='3d'")
     grid = check_voxel_grid(labels)
+    observed = _check_observed(observed, grid.shape, unobserved)
     voxels = grid_of(grid.shape) if voxels is None else voxels
     centres, ids = occupied_voxels(grid, voxels, hide_ignored)
+    seen = np.ones(len(centres), dtype=bool) if observed is None else observed[drawn_voxels(grid, hide_ignored)]
+    if observed is not None and unobserved == "off":
+        centres, seen = centres[seen], seen[seen]
+        ids = None if ids is None else ids[observed[drawn_voxels(grid, hide_ignored)]]
     if len(centres) > max_voxels:
         keep = np.linspace(0, len(centres) - 1, max_voxels).round().astype(np.int64)
-        centres = centres[keep]
+        centres, seen = centres[keep], seen[keep]
         ids = None if ids is None else ids[keep]
-    rgb = np.broadcast_to(np.array(OCCUPIED_COLOR), centres.shape) if ids is None else _PALETTE[ids]
+    rgb = np.broadcast_to(np.array(OCCUPIED_COLOR, dtype=np.uint8), centres.shape).copy() if ids is None else _PALETTE[ids]
+    rgb[~seen] = _faint(rgb[~seen], BACKGROUND_COLOR)
     ax = _axes(ax, projection="3d")
-    ax.scatter(centres[:, 0], centres[:, 1], centres[:, 2], c=rgb / 255.0, s=2, marker="s", depthshade=False)
+    ax.scatter(centres[seen, 0], centres[seen, 1], centres[seen, 2], c=rgb[seen] / 255.0, s=2, marker="s",
+               depthshade=False)
+    if (~seen).any():
+        ax.scatter(centres[~seen, 0], centres[~seen, 1], centres[~seen, 2], c=rgb[~seen] / 255.0, s=1, marker="s",
+                   depthshade=False)
     span, origin = np.array(voxels.extent), voxels.origin
     ax.set_xlim(origin[0], origin[0] + span[0])
     ax.set_ylim(origin[1], origin[1] + span[1])
@@ -297,7 +455,48 @@ def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = Fal
     ax.set_zlabel("z (m)")
     if title:
         ax.set_title(title)
+    _view_legend(ax, grid, hide_ignored, observed, unobserved, legend, rows=20)
     return ax
+
+
+def _legend_handles(classes, labels=None, faint: bool = False) -> list[Patch]:
+    """Patches of the class colours (255 "ignored"), plus the faint entry."""
+    labels = {} if labels is None else {int(k): v for k, v in labels.items()}
+    handles = []
+    for c in classes:
+        c = int(c)
+        if c == IGNORE:
+            handles.append(Patch(color=np.array(IGNORED_COLOR) / 255.0, label=labels.get(c, "ignored")))
+        elif 0 <= c < N_CLASSES:
+            handles.append(Patch(color=CLASS_COLORS[c] / 255.0, label=labels.get(c, CLASS_NAMES[c])))
+        else:
+            raise ValueError(f"classes must hold train ids 0..19 or {IGNORE}, got {c}")
+    if faint:
+        handles.append(Patch(facecolor=_faint(np.array(OCCUPIED_COLOR), BACKGROUND_COLOR) / 255.0,
+                             edgecolor="0.6", label=labels.get(-1, UNOBSERVED_LABEL)))
+    return handles
+
+
+def class_legend(ax, classes, labels=None, faint: bool = False, rows: int = 12):
+    """Put a legend of the given classes' colours right of `ax`, in as many columns as needed.
+
+    Args:
+        ax: Axes to put the legend on (2D or 3D).
+        classes: train ids to list (1..19; 255 adds an "ignored" entry).
+        labels: optional dict from id to the name shown instead (255: what grey means here;
+            -1: the faint entry).
+        faint: add an entry for voxels drawn faint (not scored).
+        rows: the most entries per column.
+
+    Returns:
+        the Legend.
+    """
+    handles = _legend_handles(classes, labels, faint)
+    if not handles:
+        raise ValueError("class_legend needs at least one class to list")
+    ncol = max(1, math.ceil(len(handles) / max(rows, 1)))
+    return ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize="small", frameon=False,
+                     ncol=ncol, handlelength=1.2, columnspacing=0.8, borderaxespad=0.0)
 
 
 def legend(ax, classes=None):
@@ -311,15 +510,8 @@ def legend(ax, classes=None):
         the Axes.
     """
     classes = range(1, N_CLASSES) if classes is None else [int(c) for c in classes]
-    handles = []
-    for c in classes:
-        if c == IGNORE:
-            handles.append(Patch(color=np.array(IGNORED_COLOR) / 255.0, label="ignored"))
-        elif 0 <= c < N_CLASSES:
-            handles.append(Patch(color=CLASS_COLORS[c] / 255.0, label=CLASS_NAMES[c]))
-        else:
-            raise ValueError(f"classes must hold train ids 0..19 or {IGNORE}, got {c}")
-    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize="small", frameon=False)
+    ax.legend(handles=_legend_handles(classes), loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize="small",
+              frameon=False)
     return ax
 
 
@@ -365,7 +557,11 @@ def class_iou_bars(iou_per_class, ax=None, reference=None, label: str = "ours", 
         ref = _semantic_iou(reference, "reference") * 100.0
         ax.bar(x + width / 2, ref, width, color="0.75", edgecolor="black", linewidth=0.5, hatch="//",
                label=reference_label)
-        ax.legend(fontsize="small")
+        # The bars of `iou_per_class` wear each class's colour: their swatch is a plain outline,
+        # not the first bar's (car's) colour.
+        ax.legend(handles=[Patch(facecolor="white", edgecolor="black", linewidth=0.5, label=f"{label} (class colours)"),
+                           Patch(facecolor="0.75", edgecolor="black", linewidth=0.5, hatch="//", label=reference_label)],
+                  fontsize="small")
     ax.set_xticks(x, CLASS_NAMES[1:], rotation=90)
     ax.set_ylabel("IoU (%)")
     ax.set_xlim(-0.6, N_CLASSES - 1.4)

@@ -17,7 +17,7 @@ from voxformer_edu.grid import BENCHMARK_GRID, VoxelGrid
 from voxformer_edu.kitti import IGNORE, N_CLASSES
 
 __all__ = ["IGNORED_COLOR", "OCCUPIED_COLOR", "ERROR_COLORS", "check_voxel_grid", "grid_of", "drawn_voxels",
-           "occupied_voxels"]
+           "occupied_voxels", "observed_only"]
 
 IGNORED_COLOR = (200, 200, 200)  # RGB of voxels labelled 255 (light grey)
 OCCUPIED_COLOR = (90, 90, 90)  # RGB of occupied voxels of a bool grid, which carry no class
@@ -95,3 +95,20 @@ def occupied_voxels(grid, voxels: VoxelGrid | None = None, hide_ignored: bool = 
     centres = (np.asarray(voxels.origin) + (idx + 0.5) * voxels.voxel_size).astype(np.float32)
     labels = None if grid.dtype == bool else grid[drawn].astype(np.uint8)
     return centres, labels
+
+
+def observed_only(grid, target) -> np.ndarray:
+    """What the benchmark scores of a grid: a copy with every voxel whose target is 255 emptied.
+
+    Args:
+        grid: array of shape (X, Y, Z) giving train ids or booleans (a prediction, M_out).
+        target: uint8 array of the same shape giving the ground truth's train ids (255 =
+            not scored: never observed, or without a class).
+
+    Returns:
+        array like `grid`, 0 (False) wherever `target` is 255.
+    """
+    grid, target = check_voxel_grid(grid, "grid"), np.asarray(target)
+    if target.shape != grid.shape:
+        raise ValueError(f"grid has shape {grid.shape} but target has shape {target.shape}")
+    return np.where(target == IGNORE, np.zeros((), grid.dtype), grid)
