@@ -1,4 +1,4 @@
-"""Where the bundled sample and the committed checkpoints are, however the package is installed.
+"""Where the bundled sample, the bundled real frame and the committed checkpoints are, however the package is installed.
 
 In a git clone or an editable install they are the repository's `data_samples/` and
 `checkpoints/`, beside the package; a wheel (`pip install .`) carries the same folders
@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["HOME_VARIABLE", "home", "sample_root", "checkpoint_path"]
+__all__ = ["HOME_VARIABLE", "home", "sample_root", "real_root", "checkpoint_path"]
 
 HOME_VARIABLE = "VOXFORMER_EDU_HOME"  # a folder holding data_samples/ and checkpoints/
 _PACKAGE = Path(__file__).resolve().parent
@@ -40,6 +40,20 @@ def home() -> Path:
 def sample_root() -> Path:
     """The bundled sample's SemanticKITTI root (it holds `sequences/00/`)."""
     return home() / "data_samples"
+
+
+def real_root() -> Path:
+    """The bundled real KITTI frame's SemanticKITTI root, `data_samples/real_kitti` (it holds
+    `sequences/00/` with frame 000000: stereo pair, scan, point labels, v1.0 voxel files; see
+    its README for the source and licences).
+
+    Raises:
+        FileNotFoundError: the folder is not installed (the message names where it looked).
+    """
+    root = sample_root() / "real_kitti"
+    if not (root / "sequences").is_dir():
+        raise FileNotFoundError(f"{root}: the bundled real KITTI frame is not installed (no sequences/ folder)")
+    return root
 
 
 def checkpoint_path(name: str) -> Path:
