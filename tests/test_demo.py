@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from voxformer_edu import cli, demo, kitti, record
+from voxformer_edu import cli, demo, kitti, record, resources
 
 SAMPLE = Path(__file__).resolve().parent.parent / "data_samples"
 
@@ -30,6 +30,17 @@ def test_demo_writes_recording_and_figures(tmp_path, capsys):
     for r in results["m_in"]:
         assert results["m_out"][r]["iou"] > results["m_in"][r]["iou"]
         assert results["prediction"][r]["iou"] > results["m_in"][r]["iou"] and results["prediction"][r]["miou"] > 0
+    # the real frame: recorded, and scored against its scan's partial truth (stage 1 adds recall there too)
+    real = results["real"]
+    assert "not the benchmark's IoU" in out and str(tmp_path / "real.rrd") in out
+    assert real["M_out"]["observed_recall"] > real["M_in"]["observed_recall"]
+    assert 0 < real["VoxFormer-S"]["labelled_accuracy"] < 1 and 0 < real["LMSCNet*"]["labelled_accuracy"] < 1
+    entities = record.read_entities(tmp_path / "real.rrd")
+    for entity in ("world/camera/image", "world/camera/depth", "world/pseudo_points", "world/lidar", "world/m_in",
+                   "world/m_out", "world/proposals", "world/prediction", "world/lidar_truth"):
+        assert entity in entities, entity
+    views = {v["name"] for v in record.read_blueprint(tmp_path / "demo.rrd")}
+    assert {"prediction (scored voxels)", "ground truth"} <= views
 
 
 def test_attention_queries_are_seen_and_spread_near_to_far():
@@ -47,7 +58,7 @@ def test_demo_errors_name_what_is_missing(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="none2.pt: checkpoint not found"):
         demo.run(SAMPLE, tmp_path, stage2_checkpoint=tmp_path / "none2.pt")
     with pytest.raises(ValueError, match="a 'occupancy' checkpoint .* expected 'voxformer-s'"):
-        demo.run(SAMPLE, tmp_path, stage2_checkpoint=demo.STAGE1_CHECKPOINT)
+        demo.run(SAMPLE, tmp_path, stage2_checkpoint=resources.checkpoint_path("stage1_tiny"), real=False)
     # a corrupt label file is reported by name
     bad = tmp_path / "bad"
     seq = kitti.sequence_dir(bad, 0)

@@ -89,7 +89,10 @@ def test_stage2_resume_continues_exactly(proposals, full_run, tmp_path):
 def test_stage2_checkpoint_rebuilds_the_model(full_run):
     cfg, full = full_run
     state = torch.load(Path(cfg.out) / "model.pt", weights_only=True)
-    assert state["step"] == 3 and state["train_config"] == asdict(cfg) and "optimizer" not in state
+    assert state["step"] == 3 and "optimizer" not in state
+    # the config as given, in one spelling, with the proposals recorded relative to the run (a sibling folder)
+    recorded = f"../{Path(cfg.proposals_dir).name}"
+    assert state["train_config"] == {**asdict(train.canonical_config(cfg)), "proposals_dir": recorded}
     assert state["kind"] == "voxformer-s" and state["model_config"] == asdict(VoxFormerConfig.tiny())
     model = pipeline.load_model(Path(cfg.out) / "model.pt")
     assert isinstance(model, VoxFormer) and model.config == VoxFormerConfig.tiny() and not model.training

@@ -25,7 +25,9 @@ are refused with the command that converts them (`scripts/convert_checkpoints.py
 from __future__ import annotations
 
 import dataclasses
+import os
 import typing
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -33,12 +35,14 @@ import torch
 from torch import nn
 
 from voxformer_edu import kitti
+from voxformer_edu.distributed import warm_up_mkl
 from voxformer_edu.model import OFFSETS_S, OFFSETS_T, VoxFormer, VoxFormerConfig
 from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet
 
 __all__ = [
     "Model", "MODELS", "FORMAT", "model_config", "build_model", "kind_of", "config_to_dict", "config_from_dict",
-    "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "load_model",
+    "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "load_model", "portable_path",
+    "resolve_recorded_path",
 ]
 
 FORMAT = 2  # the checkpoint layout written here; 1 was the trainer's settings without the model's config
@@ -65,9 +69,15 @@ MODELS = {m.kind: m for m in (
 
 
 def _row(kind: str) -> Model:
-    if kind not in MODELS:
+    if not isinstance(kind, str) or kind not in MODELS:
         raise ValueError(f"unknown model {kind!r}, expected one of {list(MODELS)}")
     return MODELS[kind]
+
+
+def _first_line(exc: BaseException) -> str:
+    """An exception as one short line: its type and the first line of its message."""
+    lines = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {lines[0][:200]}" if lines else type(exc).__name__
 
 
 def model_config(kind: str, preset: str, pretrained: str | None = None):
@@ -173,10 +183,12 @@ def load_checkpoint(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint not found")
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: empty file (0 bytes), not a voxformer_edu checkpoint")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a truncated or foreign file: say which
-        raise ValueError(f"{path}: not a readable voxformer_edu checkpoint ({type(exc).__name__}: {exc})") from None
+        raise ValueError(f"{path}: not a readable voxformer_edu checkpoint ({_first_line(exc)})") from None
     if not isinstance(state, dict):
         raise ValueError(f"{path}: not a voxformer_edu checkpoint (a {type(state).__name__}, not a dict)")
     if "kind" not in state and "config" in state:
@@ -190,20 +202,75 @@ def load_checkpoint(path) -> dict:
 
 
 def model_from_checkpoint(state: dict, device=None, source: str = "checkpoint") -> nn.Module:
-    """The trained model of a loaded checkpoint, on `device` (default the CPU) in eval mode."""
+    """The trained model of a loaded checkpoint, on `device` (default the CPU) in eval mode.
+
+    Raises:
+        ValueError: a config that builds no model, weights that do not fit it, or weights
+            that are not finite (a diverged training); the message names `source`.
+    """
+    warm_up_mkl()  # the model's first sqrt, exp, ... on several threads would be a race (`distributed`)
     kind = state["kind"]
-    config = config_from_dict(_row(kind).config, state["model_config"], f"{source}: model_config")
+    if not isinstance(state["model_config"], dict):
+        raise ValueError(f"{source}: model_config is a {type(state['model_config']).__name__}, not a dict")
     try:
+        config = config_from_dict(_row(kind).config, state["model_config"], f"{source}: model_config")
         model = build_model(kind, config)
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None
+    except (TypeError, KeyError, AttributeError, RuntimeError) as exc:  # a field of the wrong type, say
+        raise ValueError(f"{source}: its model_config builds no {kind} model ({_first_line(exc)})") from None
+    weights = state["model"]
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise ValueError(f"{source}: its \"model\" is not a state dict of tensors")
+    bad = [name for name, v in weights.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise ValueError(f"{source}: {len(bad)} weight tensor(s) hold NaN or inf ({', '.join(bad[:3])}): "
+                         "the training that wrote it diverged")
     try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()
+        model.load_state_dict(weights)
+    except (RuntimeError, TypeError, KeyError) as exc:
         raise ValueError(f"{source}: the weights do not fit the {kind} model its config describes "
-                         f"({first[0] if first else exc}...)") from None
+                         f"({_first_line(exc)}...)") from None
     return model.to(device or "cpu").eval()
+
+
+# ----------------------------------------------------------------------------------------
+# Paths recorded in a checkpoint (the training's stage-1 checkpoint and proposals)
+
+
+def portable_path(path, folder) -> str:
+    """How a checkpoint in `folder` records the file or folder `path` it depends on (the
+    stage-1 checkpoint of a VoxFormer training, say), so that it is found from any
+    working directory.
+
+    Relative to `folder` when `path` lies inside the folder above it (a sibling run, as in
+    checkpoints/stage1_tiny beside checkpoints/voxformer_s_tiny, or inside the run
+    itself): a folder of runs keeps working when it is moved or copied as a whole.
+    Absolute otherwise: a run whose dependency lies elsewhere keeps working when the run
+    alone is moved. `resolve_recorded_path` reads both.
+    """
+    path, folder = Path(path).resolve(), Path(folder).resolve()
+    if path.is_relative_to(folder.parent) and folder.parent != Path(folder.anchor):
+        return Path(os.path.relpath(path, folder)).as_posix()
+    return str(path)
+
+
+def resolve_recorded_path(value, checkpoint_path) -> Path | None:
+    """A path recorded by `portable_path` in the checkpoint at `checkpoint_path`: absolute as
+    it is, relative against the checkpoint's folder. A file written before paths were
+    recorded so kept the path relative to the working directory of its training; such a
+    path is used when it is found there and not beside the checkpoint (with a warning)."""
+    if value is None:
+        return None
+    recorded = Path(value)
+    if recorded.is_absolute():
+        return recorded
+    beside = Path(checkpoint_path).parent / recorded
+    if not beside.exists() and recorded.exists():
+        warnings.warn(f"{checkpoint_path}: the path {value} it records is not there relative to the checkpoint; "
+                      "using it relative to the working directory (a checkpoint of an earlier version)", stacklevel=2)
+        return recorded
+    return beside
 
 
 def load_model(path, device=None, kind: str | tuple[str, ...] | None = None) -> nn.Module:

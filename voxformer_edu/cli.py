@@ -6,17 +6,36 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 
 from voxformer_edu.checkpoint import MODELS
-from voxformer_edu.train import CLASS_WEIGHTS, TrainConfig
+from voxformer_edu.train import CLASS_WEIGHTS, ConfigError, TrainConfig
+
+# TrainConfig fields whose option is not --field-with-dashes
+_OPTIONS = {"proposals_dir": "--proposals", "train_sequences": "--train-sequences", "val_sequences": "--val-sequences"}
+
+
+def _option(field: str) -> str:
+    return _OPTIONS.get(field, "--" + field.replace("_", "-"))
+
+
+def _check_device(value: str | None) -> None:
+    """--device names a device this machine has (before anything is read or computed)."""
+    from voxformer_edu.distributed import default_device
+
+    if value is not None:
+        try:
+            default_device(value)
+        except ValueError as exc:
+            raise ValueError(f"--{exc}") from None  # "--device 'tpu': not a torch device ..."
 
 
 def _synth(args) -> int:
     from voxformer_edu import synth
 
     synth.generate(args.out, args.sequences, args.frames, args.seed, first_sequence=args.first, stereo=not args.no_stereo,
-                   labelled_only=args.labelled_only)
+                   labelled_only=args.labelled_only, overwrite=args.overwrite)
     print(f"wrote {args.sequences} sequence(s) under {Path(args.out) / 'sequences'}")
     return 0
 
@@ -35,6 +54,9 @@ def _evaluate(args) -> int:
 def _train(args) -> int:
     from voxformer_edu import train
 
+    if args.workers < 0:
+        raise ValueError(f"--workers must be >= 0, got {args.workers}")
+
     # The preset's config, then every option given on the command line.
     given = {
         "model": args.model, "dataset": args.dataset, "train_sequences": tuple(args.train_sequences),
@@ -46,18 +68,24 @@ def _train(args) -> int:
         "stage1_checkpoint": args.stage1_checkpoint, "proposals_dir": args.proposals,
         "class_weights": args.class_weights, "pretrained": args.pretrained,
     }
-    preset = train.TrainConfig.tiny if args.preset == "tiny" else train.TrainConfig.paper
-    cfg = preset(**{k: v for k, v in given.items() if v is not None})
-    train.train(cfg, resume=args.resume, device=args.device, workers=args.workers)
+    # the tiny preset's recipe for "tiny", the paper's for the others; the model's size is `--preset` itself
+    # (a preset the model's config does not have is refused by check_config, never replaced)
+    recipe = train.TrainConfig.tiny if args.preset == "tiny" else train.TrainConfig.paper
+    cfg = recipe(**{k: v for k, v in given.items() if v is not None}, preset=args.preset)
+    try:
+        train.train(cfg, resume=args.resume, device=args.device, workers=args.workers, overwrite=args.overwrite)
+    except ConfigError as exc:  # name the option, not the field
+        raise ValueError(str(exc).replace(f"TrainConfig.{exc.field}", _option(exc.field))) from None
     if os.environ.get("RANK", "0") == "0":
         print(f"model: {cfg.out}/model.pt")
     return 0
 
 
 def _predict(args) -> int:
-    from voxformer_edu import checkpoint, pipeline
+    from voxformer_edu import checkpoint, kitti, pipeline
 
     kind = checkpoint.load_checkpoint(args.checkpoint)["kind"]
+    kitti.check_writable(args.out, "predictions")  # before any compute
     if kind == "occupancy":
         if args.stage1_checkpoint or args.proposals:
             raise ValueError(f"{args.checkpoint}: an occupancy network writes the proposals itself; "
@@ -77,7 +105,7 @@ def _demo(args) -> int:
     from voxformer_edu import demo
 
     demo.run(args.sample, args.out, sequence=args.sequence, stage1_checkpoint=args.stage1_checkpoint,
-             stage2_checkpoint=args.checkpoint)
+             stage2_checkpoint=args.checkpoint, real=not args.no_real)
     return 0
 
 
@@ -85,13 +113,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="voxformer-edu", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="run the pipeline on the bundled sample; write figures and a rerun recording")
-    p.add_argument("--sample", default=str(Path(__file__).resolve().parent.parent / "data_samples"),
+    p = sub.add_parser("demo", help="run the pipeline on the bundled sample and the real KITTI frame; write figures "
+                       "and rerun recordings")
+    p.add_argument("--sample", default=None,
                    help="SemanticKITTI-layout root of the sample (default: the bundled data_samples/)")
     p.add_argument("--sequence", default="00", help="sequence id inside the sample")
     p.add_argument("--out", default="outputs", help="folder for demo.rrd and the PNG figures")
     p.add_argument("--stage1-checkpoint", default=None, help="stage-1 model.pt (default: the committed tiny one)")
     p.add_argument("--checkpoint", default=None, help="VoxFormer-S model.pt (default: the committed tiny one)")
+    p.add_argument("--no-real", action="store_true",
+                   help="skip the bundled real KITTI frame (scored against its LiDAR scan, recorded in OUT/real.rrd)")
     p.set_defaults(func=_demo)
 
     p = sub.add_parser("synth", help="generate synthetic street-scene sequences in SemanticKITTI's layout")
@@ -103,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-stereo", action="store_true", help="skip the stereo depth maps (depth/NNNNNN.npy)")
     p.add_argument("--labelled-only", action="store_true",
                    help="render only the labelled frames (enough for stage 1 and VoxFormer-S, not for -T)")
+    p.add_argument("--overwrite", action="store_true", help="replace sequences that exist in OUT (else an error)")
     p.set_defaults(func=_synth)
 
     p = sub.add_parser("train", help="train a model on a SemanticKITTI-layout dataset (torchrun: several processes)",
@@ -111,7 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
     d = TrainConfig()
     p.add_argument("--model", default=None, choices=list(MODELS),
                    help="; ".join(f"{m.kind}: {m.description}" for m in MODELS.values()) + f" ({d.model})")
-    p.add_argument("--preset", default=d.preset, help="model size: tiny or paper (a preset of the model's config)")
+    p.add_argument("--preset", default=d.preset,
+                   help="model size: tiny or paper (or another preset of the model's config, e.g. small)")
     p.add_argument("--dataset", required=True, help="dataset root (ROOT/sequences/XX/...)")
     p.add_argument("--train-sequences", nargs="+", required=True, help="sequence ids to train on")
     p.add_argument("--val-sequences", nargs="*", default=None, help="sequence ids to validate on")
@@ -135,9 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="semantic models: Eq. 6's weights from SemanticKITTI's table or the training targets "
                    "(tiny: dataset, paper: semantickitti)")
     p.add_argument("--pretrained", default=None, help="VoxFormer, paper: local torchvision ResNet-50 weights (.pth)")
-    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: CUDA when available; torchrun: LOCAL_RANK)")
+    p.add_argument("--device", default=None,
+                   help="cpu, cuda or cuda:N (default: CUDA when available; torchrun: LOCAL_RANK)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader processes reading the images")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--overwrite", action="store_true", help="replace the run in OUT (else a run there is an error)")
     p.set_defaults(func=_train)
 
     p = sub.add_parser("predict", help="export stage 1's proposals or the benchmark predictions of a semantic model",
@@ -166,8 +201,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (OSError, ValueError) as exc:  # bad files and arguments: a message, not a traceback
-        print(f"voxformer-edu {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+
+    def one_line(message, category, filename, lineno, file=None, line=None):
+        print(f"voxformer-edu {args.command}: warning: {message}", file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = one_line  # library warnings as one line each, like the errors
+        try:
+            _check_device(getattr(args, "device", None))
+            return args.func(args)
+        except (OSError, ValueError) as exc:  # bad files and arguments: a message, not a traceback
+            print(f"voxformer-edu {args.command}: error: {_message(exc)}", file=sys.stderr)
+            return 2
+
+
+def _message(exc: BaseException) -> str:
+    """An error as one line (an OSError of the system, "[Errno 13] Permission denied: 'x'",
+    names its file itself)."""
+    return " ".join(str(exc).split()) or type(exc).__name__

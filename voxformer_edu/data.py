@@ -30,8 +30,10 @@ class SemanticKittiSSC(Dataset):
             frame (metres), or None to read no depth.
         images: read the images (stage 1 needs only depth and targets).
         right: also read image_3 of the current frame.
-        targets: read the voxel ground truth (False for a split without labels: then
-            every 5th frame of image_2 is an item).
+        targets: read the voxel ground truth.
+        labelled: the items are the labelled frames, those with a voxels/NNNNNN.label
+            (True), or every 5th frame of image_2 (False, a split without labels);
+            default: `targets`. Listing the labelled frames reads no label file.
 
     Each item is a dict of numpy arrays (the default collate turns them into tensors):
         "sequence" str, "frame" int,
@@ -56,6 +58,7 @@ class SemanticKittiSSC(Dataset):
         images: bool = True,
         right: bool = False,
         targets: bool = True,
+        labelled: bool | None = None,
     ):
         if not frame_offsets or frame_offsets[0] != 0:
             raise ValueError(f"frame_offsets must start with 0 (the current frame), got {frame_offsets}")
@@ -64,21 +67,23 @@ class SemanticKittiSSC(Dataset):
             raise FileNotFoundError(f"{self.root}: no sequences/ folder (is this a SemanticKITTI root?)")
         self.frame_offsets = tuple(int(o) for o in frame_offsets)
         self.depth_dir, self.images, self.right, self.targets = depth_dir, images, right, targets
+        labelled = targets if labelled is None else labelled
+        if targets and not labelled:
+            raise ValueError("SemanticKittiSSC: targets need the labelled frames (labelled=True)")
         self.items: list[tuple[str, int]] = []
         self.calib: dict[str, dict] = {}
         self.poses: dict[str, np.ndarray] = {}
-        for seq in sequences:
-            seq_dir = kitti.sequence_dir(self.root, seq)
-            name = seq_dir.name
-            if not seq_dir.is_dir():
-                raise FileNotFoundError(f"{seq_dir}: sequence not found")
+        for name in kitti.sequence_names(sequences):
+            seq_dir = kitti.existing_sequence_dir(self.root, name)
             self.calib[name] = kitti.read_calib(seq_dir / "calib.txt")
             self.poses[name] = kitti.read_poses(seq_dir / "poses.txt")
-            if targets:
+            if labelled:
                 frames = kitti.labelled_frames(self.root, name)
             else:
-                n_images = len(list((seq_dir / kitti.IMAGES_LEFT).glob("*.png")))
-                frames = list(range(0, n_images, kitti.LABELLED_EVERY))
+                images = seq_dir / kitti.IMAGES_LEFT
+                if not images.is_dir():
+                    raise kitti.KittiFormatError(f"{images}: no image_2/ folder (the frames of a split without labels)")
+                frames = [f for f in kitti.frame_files(images, ".png") if f % kitti.LABELLED_EVERY == 0]
             for f in frames:
                 if f >= len(self.poses[name]):
                     raise kitti.KittiFormatError(f"{seq_dir / 'poses.txt'}: no pose for frame {f}")
@@ -106,7 +111,10 @@ class SemanticKittiSSC(Dataset):
         if self.right:
             item["image_right"] = kitti.read_image(kitti.frame_path(self.root, seq, kitti.IMAGES_RIGHT, frame, ".png"))
         if self.depth_dir is not None:
-            item["depth"] = kitti.read_depth(kitti.frame_path(self.root, seq, self.depth_dir, frame, ".npy"))
+            image = kitti.frame_path(self.root, seq, kitti.IMAGES_LEFT, frame, ".png")
+            size = kitti.image_shape(image) if image.is_file() else None  # the depth map must be at its resolution
+            item["depth"] = kitti.read_depth(kitti.frame_path(self.root, seq, self.depth_dir, frame, ".npy"),
+                                             image_size=size)
         if self.targets:
             label_path = kitti.frame_path(self.root, seq, kitti.VOXELS, frame, ".label")
             invalid = kitti.read_bin(kitti.frame_path(self.root, seq, kitti.VOXELS, frame, ".invalid"))

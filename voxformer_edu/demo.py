@@ -12,6 +12,7 @@ figures go to `OUT/*.png`.
 
 from __future__ import annotations
 
+import shlex
 import time
 from pathlib import Path
 
@@ -24,13 +25,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from voxformer_edu import depth, geometry, kitti, metrics, pipeline, record, viz, voxels  # noqa: E402
+from voxformer_edu import depth, geometry, kitti, lidar, metrics, pipeline, record, resources, viz, voxels  # noqa: E402
 from voxformer_edu.data import SemanticKittiSSC  # noqa: E402
 from voxformer_edu.geometry import Camera  # noqa: E402
 
-CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
-STAGE1_CHECKPOINT = CHECKPOINTS / "stage1_tiny" / "model.pt"
-STAGE2_CHECKPOINT = CHECKPOINTS / "voxformer_s_tiny" / "model.pt"
+__all__ = ["run", "run_real", "attention_queries", "write_figures", "rerun_command"]
+
+STAGE1, STAGE2, LMSCNET = "stage1_tiny", "voxformer_s_tiny", "lmscnet_paper"  # the committed models (`resources`)
 N_ATTENTION_QUERIES = 6  # queries whose cross-attention samples are recorded
 
 QUERY_COLORS = np.array([(228, 26, 28), (55, 126, 184), (77, 175, 74), (152, 78, 163), (255, 127, 0), (166, 86, 40)],
@@ -55,22 +56,23 @@ def attention_queries(centres: np.ndarray, hit: np.ndarray, n: int = N_ATTENTION
     return by_distance[np.unique(picks)]
 
 
-def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stage2_checkpoint=None) -> dict:
+def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkpoint=None, stage2_checkpoint=None,
+        real: bool = True) -> dict:
     """Run the demo and return {"m_in": {range_m: scores}, "m_out": {...}, "prediction": {...}}
     (completion scores of M_in at 1:1 and M_out at 1:2; the benchmark's scores, mIoU
-    included, of stage 2's prediction at 1:1). The checkpoints default to the committed
-    tiny ones (`STAGE1_CHECKPOINT`, `STAGE2_CHECKPOINT`).
+    included, of stage 2's prediction at 1:1), and with `real` also "real": `run_real`'s
+    partial-truth scores of the bundled real KITTI frame. The sample and the checkpoints
+    default to the bundled ones (`resources`: the sample, the committed tiny models).
 
     Raises:
         FileNotFoundError / KittiFormatError / ValueError: the sample or a checkpoint is
         missing or a file is corrupt; the message names the file.
     """
     t0 = time.perf_counter()
-    stage1_checkpoint, stage2_checkpoint = stage1_checkpoint or STAGE1_CHECKPOINT, stage2_checkpoint or STAGE2_CHECKPOINT
-    occupancy_net = pipeline.load_model(stage1_checkpoint, kind="occupancy")
-    voxformer = pipeline.load_model(stage2_checkpoint, kind="voxformer-s")
-    sample_root, out_dir = Path(sample_root), Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    occupancy_net = pipeline.load_model(stage1_checkpoint or resources.checkpoint_path(STAGE1), kind="occupancy")
+    voxformer = pipeline.load_model(stage2_checkpoint or resources.checkpoint_path(STAGE2), kind="voxformer-s")
+    sample_root, out_dir = Path(sample_root or resources.sample_root()), Path(out_dir)
+    kitti.check_writable(out_dir, "demo's output")  # before any compute
     dataset = SemanticKittiSSC(sample_root, [sequence], depth_dir=None, images=False)  # images read below, whole
     seq_dir = kitti.sequence_dir(sample_root, sequence)
     if len(dataset) == 0:
@@ -79,14 +81,18 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stag
     H, W = kitti.IMAGE_CROP
     scores = {"m_in": metrics.RangeMetrics(), "m_out": metrics.RangeMetrics(), "prediction": metrics.RangeMetrics()}
     rrd = out_dir / "demo.rrd"
-    with record.Recorder(rrd) as rec:
-        for i in tqdm(range(len(dataset)), desc="demo", unit="frame"):
+    layout = record.blueprint(
+        {"prediction (scored voxels)": ["world/prediction", "world/prediction_unscored", "world/errors"],
+         "ground truth": ["world/ground_truth"],
+         "stage 1": ["world/pseudo_points", "world/m_in", "world/m_out", "world/proposals", "world/attention"]},
+        camera="world/camera", hidden=["world/prediction_unscored", "world/errors", "world/m_in", "world/pseudo_points"])
+    with record.Recorder(rrd, blueprint=layout) as rec, tqdm(range(len(dataset)), desc="demo", unit="frame") as bar:
+        for i in bar:
             item = dataset[i]
             frame, target = item["frame"], item["target"]
             P2, Tr = item["P2"], item["Tr"]
             # 1. stereo depth (cam2 | cam3, full images, then the paper's crop)
-            left = kitti.read_image(kitti.frame_path(sample_root, sequence, kitti.IMAGES_LEFT, frame, ".png"), crop=False)
-            right = kitti.read_image(kitti.frame_path(sample_root, sequence, kitti.IMAGES_RIGHT, frame, ".png"), crop=False)
+            left, right = _stereo_pair(sample_root, sequence, frame)
             image = np.ascontiguousarray(left[:H, :W])
             stereo = depth.stereo_depth(left, right, P2, P3)[:H, :W]
             # 2. Eq. 1: the pseudo point cloud in the LiDAR frame -> 3. M_in
@@ -116,7 +122,8 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stag
             picked = attention_queries(centres, samples["hit"][0, 0][samples["mask"][0]].numpy())
             picked_pixels = samples["pixels"][0, 0, picked].numpy()  # (n, M, 1, P, 2)
             _log_attention(rec, centres[picked], picked_pixels, samples["weights"][0, 0, picked].numpy())
-            rec.log_voxels("world/prediction", prediction)
+            rec.log_voxels("world/prediction", voxels.observed_only(prediction, target))
+            rec.log_voxels("world/prediction_unscored", np.where(target == kitti.IGNORE, prediction, 0).astype(np.uint8))
             rec.log_voxels("world/ground_truth", target)
             for name, grid in metrics.voxel_errors(prediction, target).items():
                 rec.log_voxels(f"world/errors/{name}", grid, color=voxels.ERROR_COLORS[name])
@@ -132,10 +139,90 @@ def run(sample_root, out_dir, sequence: str = "00", stage1_checkpoint=None, stag
     plt.savefig(out_dir / "class_iou.png", dpi=100, bbox_inches="tight")
     plt.close("all")
     _print_results(results, sequence)
-    print(f"recording: {rrd}  (open it with: rerun {rrd})")
+    print(f"recording: {rrd}  (open it with: {rerun_command(rrd)})")
+    if real:
+        lmscnet = pipeline.load_model(resources.checkpoint_path(LMSCNET), kind="lmscnet")
+        results["real"] = run_real(out_dir, occupancy_net, voxformer, lmscnet)
     print(f"figures:   {', '.join(str(p) for p in sorted(out_dir.glob('*.png')))}")
     print(f"done in {time.perf_counter() - t0:.1f} s")
     return results
+
+
+def rerun_command(path) -> str:
+    """The shell command that opens a recording, its path quoted for the shell."""
+    return f"rerun {shlex.quote(str(path))}"
+
+
+def _stereo_pair(root: Path, sequence: str, frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """The full images of cameras 2 and 3 of a frame, checked: each holds the paper's crop,
+    and the two have one size (the stereo matcher needs a rectified pair)."""
+    paths = [kitti.frame_path(root, sequence, side, frame, ".png") for side in (kitti.IMAGES_LEFT, kitti.IMAGES_RIGHT)]
+    left, right = (kitti.read_image(path, crop=False) for path in paths)
+    H, W = kitti.IMAGE_CROP
+    for path, image in zip(paths, (left, right)):
+        if image.shape[0] < H or image.shape[1] < W:
+            raise kitti.KittiFormatError(f"{path}: image is {image.shape[0]}x{image.shape[1]}, smaller than the "
+                                         f"{H}x{W} crop")
+    if left.shape != right.shape:
+        raise kitti.KittiFormatError(f"{paths[1]}: image is {right.shape[0]}x{right.shape[1]}, its left image "
+                                     f"{paths[0].name} {left.shape[0]}x{left.shape[1]}: a stereo pair has one size")
+    return left, right
+
+
+def run_real(out_dir, occupancy_net, voxformer, lmscnet=None, root=None) -> dict:
+    """The pipeline on the bundled real KITTI frame (sequence 00, frame 000000 of
+    `resources.real_root()`): stereo depth → M_in → M_out → VoxFormer-S (and LMSCNet*),
+    scored against what the frame's one LiDAR scan shows and recorded in OUT/real.rrd.
+
+    A single labelled scan is a partial truth (`lidar.partial_truth_scores`): the share of
+    the scan's occupied voxels a prediction marks occupied (observed recall), and the share
+    of its labelled voxels that get their class (class accuracy), in camera 2's view. Neither
+    is the benchmark's IoU, which needs the completed ground truth the frame does not have.
+
+    Returns:
+        {name: `lidar.partial_truth_scores` dict} for "M_in", "M_out", "VoxFormer-S" and,
+        with `lmscnet`, "LMSCNet*".
+    """
+    frame = lidar.read_frame(root or resources.real_root(), "00", 0)
+    calib, H, W = frame.calib, *kitti.IMAGE_CROP
+    # 1. stereo depth of the real pair -> 2. M_in -> 3. M_out -> 4. VoxFormer-S
+    stereo = depth.stereo_depth(frame.left, frame.right, calib["P2"], calib["P3"])[:H, :W]
+    image = np.ascontiguousarray(frame.left[:H, :W])
+    m_in = pipeline.m_in(stereo, calib)
+    m_out = pipeline.occupancy_of(occupancy_net, m_in)  # (128, 128, 16)
+    camera = Camera.from_calib(calib, (H, W))
+    prediction, samples = voxformer.predict_with_attention(torch.from_numpy(image)[None, None], camera, m_out[None])
+    predictions = {"M_in": m_in, "M_out": m_out.numpy(), "VoxFormer-S": prediction[0].numpy().astype(np.uint8)}
+    if lmscnet is not None:
+        predictions["LMSCNet*"] = pipeline.predict_frame(lmscnet, [], calib, stereo)
+    # 5. scores against the scan's partial truth, in camera 2's view
+    truth, observed = frame.partial_truth()
+    view = lidar.in_view(calib["P2"], calib["Tr"], (H, W))
+    scores = {name: lidar.partial_truth_scores(p, truth, observed, view) for name, p in predictions.items()}
+
+    rrd = Path(out_dir) / "real.rrd"
+    layout = record.blueprint({"VoxFormer-S on the real frame": ["world/prediction"],
+                               "the scan's labelled voxels (partial truth)": ["world/lidar_truth", "world/lidar"],
+                               "stage 1": ["world/pseudo_points", "world/m_in", "world/m_out", "world/proposals"]},
+                              camera="world/camera", hidden=["world/m_in", "world/pseudo_points"])
+    with record.Recorder(rrd, blueprint=layout) as rec:
+        rec.set_frame(frame.frame)
+        rec.log_camera("world/camera", image, calib["P2"], calib["Tr"], depth=stereo)
+        rec.log_points("world/pseudo_points", geometry.depth_to_lidar(stereo, calib["P2"], calib["Tr"]),
+                       colors=image[stereo > 0], radii=0.03)
+        rec.log_points("world/lidar", frame.points[:, :3], class_ids=kitti.raw_to_train(frame.raw_ids, "point labels"),
+                       radii=0.03)
+        rec.log_voxels("world/m_in", m_in)
+        rec.log_voxels("world/m_out", predictions["M_out"])
+        rec.log_points("world/proposals", samples["centres"][0][samples["mask"][0]].numpy(),
+                       colors=np.array([20, 20, 20], np.uint8), radii=0.15)
+        rec.log_voxels("world/prediction", predictions["VoxFormer-S"])
+        rec.log_voxels("world/lidar_truth", truth)
+    print("\nThe bundled real KITTI frame (sequence 00, frame 0), against its LiDAR scan's partial truth in camera 2's "
+          "view (not the benchmark's IoU):")
+    print(lidar.format_partial_scores(scores))
+    print(f"recording: {rrd}  (open it with: {rerun_command(rrd)})")
+    return scores
 
 
 def _log_attention(rec: record.Recorder, centres: np.ndarray, pixels: np.ndarray, weights: np.ndarray) -> None:
@@ -175,15 +262,19 @@ def write_figures(out_dir: Path, image, stereo, m_in, m_out, prediction, target,
         plt.savefig(out_dir / "depth_error.png", dpi=100, bbox_inches="tight")
         plt.close("all")
     pairs = {
-        "bev.png": ((m_in, False, "M_in (voxelized stereo depth)"), (target, True, "ground truth (evaluated voxels)")),
-        "bev_stage1.png": ((viz.occupancy_by_truth(m_out, target_1_2), False, "M_out (true class; grey: empty/unknown)"),
-                           (target_1_2, True, "1:2 ground truth (evaluated voxels)")),
-        "bev_prediction.png": ((prediction, False, "VoxFormer-S prediction"), (target, True, "ground truth (evaluated voxels)")),
+        "bev.png": ((m_in, False, "M_in (voxelized stereo depth)", {}), (target, True, "ground truth (evaluated voxels)", {})),
+        "bev_stage1.png": ((viz.occupancy_by_truth(m_out, target_1_2), False,
+                            "M_out (grey: empty in the truth; faint: not observed)",
+                            {"observed": target_1_2 != kitti.IGNORE, "legend": {kitti.IGNORE: "occupied, empty in the truth"}}),
+                           (target_1_2, True, "1:2 ground truth (evaluated voxels)", {})),
+        "bev_prediction.png": ((prediction, False, "VoxFormer-S prediction (faint: not scored)",
+                                {"observed": target != kitti.IGNORE}),
+                               (target, True, "ground truth (evaluated voxels)", {})),
     }
     for name, panels in pairs.items():
-        fig, axes = plt.subplots(1, 2, figsize=(10, 5))
-        for ax, (grid, hide, title) in zip(axes, panels):
-            viz.bev(grid, ax=ax, hide_ignored=hide, title=title)
+        fig, axes = plt.subplots(1, 2, figsize=(14, 5.5), layout="constrained")
+        for ax, (grid, hide, title, options) in zip(axes, panels):
+            viz.bev(grid, ax=ax, hide_ignored=hide, title=title, **options)
         fig.savefig(out_dir / name, dpi=100, bbox_inches="tight")
         plt.close("all")
     ax = viz.show_image(image, title="cross-attention samples of a few queries (layer 1, Eq. 4)")

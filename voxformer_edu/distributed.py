@@ -7,6 +7,19 @@ collective steps the trainer and the evaluation need: sums and means over the ra
 barrier, rank 0's buffers to every rank, a check that the replicas agree, and every
 rank's random-number state for checkpoints that resume exactly. In a single process
 every one of them is a no-op.
+
+Repeatable CPU math (`warm_up_mkl`). ATen computes float sqrt, exp, log, tanh, ... of
+contiguous tensors with MKL's vector math (VML), each intra-op thread on its chunk.
+oneMKL 2024.2, the version in torch's wheels, picks each VML function's kernel on its
+first call, and when that first call runs on several threads at once, one thread can
+run a low-accuracy kernel for its whole chunk (pytorch/pytorch#188792). In training
+that first concurrent call is AdamW's sqrt in the first step (a parameter of more than
+2,048 values is split between two threads): where the race struck, a fresh run at 2
+threads ended with other weights than its twin (about one run in four on the machine
+that found it), and at one thread never. `setup_world` and every model loaded from a
+checkpoint first call each such function once on a few values, in one thread; every
+later call then takes the accurate kernel, and a run repeats bit for bit at any (fixed)
+number of threads.
 """
 
 from __future__ import annotations
@@ -19,8 +32,8 @@ import torch
 import torch.distributed as tdist
 
 __all__ = [
-    "World", "launched", "default_device", "setup_world", "sum_over_ranks", "mean_over_ranks", "check_replicas",
-    "barrier", "broadcast_buffers", "rng_state", "gather_rng", "restore_rng",
+    "World", "launched", "default_device", "warm_up_mkl", "setup_world", "sum_over_ranks", "mean_over_ranks",
+    "check_replicas", "barrier", "broadcast_buffers", "rng_state", "gather_rng", "restore_rng",
 ]
 
 
@@ -45,8 +58,50 @@ def launched() -> bool:
 
 
 def default_device(device: str | None) -> torch.device:
-    """`device`, or CUDA when available, else the CPU."""
-    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    """`device`, or CUDA when available, else the CPU.
+
+    Raises:
+        ValueError: `device` is no torch device, or one this machine does not have (CUDA
+            in a CPU-only torch, a GPU index beyond the last); the message names it.
+    """
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device {device!r}: not a torch device (expected cpu, cuda or cuda:N)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "this torch is built without CUDA" if torch.version.cuda is None else "no GPU is visible"
+            raise ValueError(f"device {device!r}: CUDA is not available ({why}); use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r}: this machine has {torch.cuda.device_count()} GPU(s), "
+                             f"cuda:0..cuda:{torch.cuda.device_count() - 1}")
+    elif dev.type != "cpu":
+        backend = getattr(torch.backends, dev.type, None)
+        if backend is None or not getattr(backend, "is_available", lambda: False)():
+            raise ValueError(f"device {device!r}: not available here (expected cpu, cuda or cuda:N)")
+    return dev
+
+
+# The float unary ops ATen hands to MKL's VML (aten/src/ATen/cpu/vml.h)
+_VML_OPS = ("sqrt", "exp", "expm1", "log", "log1p", "log2", "log10", "sin", "cos", "tan", "tanh", "asin", "acos",
+            "atan", "erf", "erfc", "erfinv", "trunc")
+_warmed_up = False
+
+
+def warm_up_mkl() -> None:
+    """Call each of MKL's vector-math functions once, in this thread, on a few values of
+    float32 and float64, so that no first call ever runs on several threads at once
+    (see the module docstring). Once per process; it takes about 10 ms."""
+    global _warmed_up
+    if _warmed_up:
+        return
+    for dtype in (torch.float32, torch.float64):
+        x = torch.full((64,), 0.5, dtype=dtype)  # < 2,048 values: one thread
+        for name in _VML_OPS:
+            getattr(torch, name)(x)
+    _warmed_up = True
 
 
 def setup_world(device: str | None = None) -> World:
@@ -62,6 +117,8 @@ def setup_world(device: str | None = None) -> World:
     """
     if not launched() and not tdist.is_initialized():
         return World(device=default_device(device))
+    if device is not None and device != "cpu":
+        default_device(device)  # a device this machine has (each rank then takes LOCAL_RANK's GPU)
     use_cuda = torch.cuda.is_available() and device != "cpu"
     owns = not tdist.is_initialized()
     if owns:

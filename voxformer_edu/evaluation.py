@@ -15,7 +15,7 @@ from torch.utils.data import Dataset, default_collate
 from tqdm import tqdm
 
 from voxformer_edu import geometry, kitti, metrics
-from voxformer_edu.checkpoint import load_checkpoint, load_model, model_from_checkpoint
+from voxformer_edu.checkpoint import load_checkpoint, load_model, model_from_checkpoint, resolve_recorded_path
 from voxformer_edu.distributed import World, default_device, sum_over_ranks
 from voxformer_edu.occupancy import predict_occupancy
 from voxformer_edu.pipeline import Stage1Frames, Stage2Frames, predict_batch
@@ -91,9 +91,11 @@ def evaluate_ssc(model: nn.Module, dataset: Dataset, world: World | None = None,
     was_training = model.training
     model.eval()
     scores = metrics.RangeMetrics()
-    for i in tqdm(range(world.rank, len(dataset), world.size), desc="validation", unit="frame", disable=not progress):
-        batch = default_collate([dataset[i]])
-        scores.add_batch(predict_batch(model, batch).cpu(), batch["target"])
+    with tqdm(range(world.rank, len(dataset), world.size), desc="validation", unit="frame",
+              disable=not progress) as bar:
+        for i in bar:
+            batch = default_collate([dataset[i]])
+            scores.add_batch(predict_batch(model, batch).cpu(), batch["target"])
     model.train(was_training)
     return _all_reduce_metrics(scores, world).compute()
 
@@ -113,19 +115,26 @@ def evaluate_checkpoint(checkpoint, dataset, sequences, stage1_checkpoint=None, 
         progress: show progress bars.
 
     Returns:
-        {range_m: `metrics.SSCMetrics.compute()` dict} for 12.8, 25.6 and 51.2 m.
+        {range_m: `metrics.SSCMetrics.compute()` dict} for 12.8, 25.6 and 51.2 m
+        (`metrics.check_scored`: an error where no voxel is scored).
     """
     device = default_device(device)
     state = load_checkpoint(checkpoint)
     model = model_from_checkpoint(state, device, str(checkpoint))
     if state["kind"] == "occupancy":
         raise ValueError(f"{checkpoint}: an occupancy network; score it with `evaluate_stage1`")
+    split = f"{dataset}, sequences {', '.join(kitti.sequence_names(sequences))}"
     if state["kind"] == "lmscnet":
         frames = Stage1Frames(dataset, sequences, depth_dir, progress, full_target=True)
-        return evaluate_ssc(model, frames, progress=progress)
-    stage1_checkpoint = stage1_checkpoint or state.get("train_config", {}).get("stage1_checkpoint")
+        results = evaluate_ssc(model, frames, progress=progress)
+        metrics.check_scored(results, split)  # no score of a split where none is scored
+        return results
+    if stage1_checkpoint is None:  # the one it was trained with, relative to the checkpoint's folder
+        stage1_checkpoint = resolve_recorded_path(state.get("train_config", {}).get("stage1_checkpoint"), checkpoint)
     if stage1_checkpoint is None:
         raise ValueError(f"{checkpoint}: trained on proposal files; pass the stage-1 checkpoint that gives M_out")
     stage1 = load_model(stage1_checkpoint, device, kind="occupancy")
     frames = Stage2Frames(dataset, sequences, model.config.frame_offsets, stage1, depth_dir=depth_dir, progress=progress)
-    return evaluate_ssc(model, frames, progress=progress)
+    results = evaluate_ssc(model, frames, progress=progress)
+    metrics.check_scored(results, split)
+    return results

@@ -16,6 +16,11 @@ wrong; they never fail with a bare reshape error and never remap an unknown id s
 from __future__ import annotations
 
 import os
+import re
+import secrets
+import socket
+import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +35,7 @@ VOXEL_SIZE = BENCHMARK_GRID.voxel_size  # 0.2 metres per voxel edge
 VOX_ORIGIN = BENCHMARK_GRID.origin  # (0, -25.6, -2.0) metres, the outer corner of voxel (0, 0, 0)
 N_VOXELS = BENCHMARK_GRID.n_voxels  # 2,097,152
 IMAGE_CROP = (370, 1220)  # (rows, cols) kept from the top-left of every image
+LARGEST_IMAGE = (376, 1242)  # (rows, cols) of the largest KITTI odometry image (sequence 03 is 375 x 1242)
 LABELLED_EVERY = 5  # the SSC ground truth exists for every 5th frame
 IGNORE = 255  # train id of voxels that no metric or loss looks at
 
@@ -196,8 +202,9 @@ def _check_size(path: Path, data: np.ndarray, expected: int, what: str, shape=GR
 
 def atomic_write(path: str | os.PathLike, write) -> None:
     """Write a file so that `path` never holds a half-written one: `write(tmp)` writes a
-    temporary file beside it (a name of its own per process), which is then renamed into
-    place. The parent folder is created when missing.
+    temporary file beside it (a name of its own per call: process id and a random token,
+    so concurrent writers, on one machine or several, never share one), which is then
+    renamed into place. The parent folder is created when missing.
 
     Args:
         path: the file to write.
@@ -206,12 +213,110 @@ def atomic_write(path: str | os.PathLike, write) -> None:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
         write(tmp)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def check_writable(folder: str | os.PathLike, what: str = "output folder") -> Path:
+    """Create `folder` when missing and check that files can be written in it (a probe file
+    is written and removed), so that a bad output folder is found before any compute.
+
+    Raises:
+        OSError: the folder cannot be created or written; the message names it.
+    """
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test.{os.getpid()}.{secrets.token_hex(4)}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OSError(f"{folder}: cannot write the {what} there ({exc.strerror or exc})") from None
+    return folder
+
+
+class FolderLock:
+    """An exclusive lock held by the one writer that may fill a folder (a training's
+    output folder, a sequence being generated), from `acquire` (or `with`) to `release`.
+
+    The lock is an OS file lock (`fcntl.flock`; on Windows `msvcrt.locking`) on the file
+    FOLDER/NAME, which records who holds it (process, host) and is removed on release. An
+    OS lock dies with its process, so a crashed writer never leaves a stale one. Taking a
+    lock that another process holds raises at once, naming the holder.
+    """
+
+    def __init__(self, folder: str | os.PathLike, what: str = "folder", name: str = ".lock"):
+        self.folder, self.what, self.path, self._file = Path(folder), what, Path(folder) / name, None
+
+    def acquire(self) -> "FolderLock":
+        check_writable(self.folder, self.what)
+        while True:
+            f = open(self.path, "a+")
+            try:
+                _lock_file(f)
+            except _HELD:
+                f.seek(0)
+                holder = f.read().strip() or "another process"
+                f.close()
+                raise OSError(f"{self.folder}: the {self.what} is in use by {holder} (lock {self.path}); wait for "
+                              "it to finish or choose another folder") from None
+            except OSError as exc:  # a filesystem without locks: go on, unprotected, and say so
+                f.close()
+                warnings.warn(f"{self.folder}: cannot lock the {self.what} ({exc.strerror or exc}); a second writer "
+                              "into it would not be stopped", stacklevel=2)
+                return self
+            try:  # the holder before us may have removed the file between our open and our lock
+                same = os.fstat(f.fileno()).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            f.close()
+        f.seek(0)
+        f.truncate()
+        f.write(f"process {os.getpid()} on {socket.gethostname()}\n")
+        f.flush()
+        self._file = f
+        return self
+
+    def release(self) -> None:
+        if self._file is None:
+            return
+        if sys.platform != "win32":  # removed while still locked, so no one locks a file on its way out
+            self.path.unlink(missing_ok=True)
+        self._file.close()  # closing the file releases the lock
+        self._file = None
+        if sys.platform == "win32":
+            try:
+                self.path.unlink(missing_ok=True)
+            except OSError:
+                pass
+
+    def __enter__(self) -> "FolderLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+_HELD = (BlockingIOError, PermissionError)  # what a non-blocking lock raises when another process holds it
+
+
+def _lock_file(f) -> None:
+    """An exclusive, non-blocking OS lock on an open file (`_HELD` when another holds it)."""
+    if sys.platform == "win32":
+        import msvcrt
+
+        f.seek(0)
+        msvcrt.locking(f.fileno(), msvcrt.LK_NBLCK, 1)
+    else:
+        import fcntl
+
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
 
 
 def _write_bytes(path: Path, payload: bytes) -> None:
@@ -414,10 +519,30 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
     _write_bytes(Path(path), buf.tobytes())
 
 
-def read_depth(path: str | os.PathLike, crop: bool = True) -> np.ndarray:
+def image_shape(path: str | os.PathLike) -> tuple[int, int]:
+    """(rows, cols) of an image file without decoding it (PNG's header; other formats are
+    decoded)."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    return read_image(path, crop=False).shape[:2]
+
+
+def read_depth(path: str | os.PathLike, crop: bool = True, image_size: tuple[int, int] | None = None) -> np.ndarray:
     """Read an external depth map: one float32 `.npy` per frame, (H, W), metres.
 
-    Pixels without a depth hold 0 (or a non-finite value, which is turned into 0).
+    Pixels without a depth hold 0 (or a non-finite value, which is turned into 0). A
+    depth map is at its image's resolution, or already cropped to 370 x 1220; any other
+    size (one of twice the resolution, say, whose top-left corner is not the crop) is
+    refused rather than cropped.
+
+    Args:
+        crop: return the top-left 370 x 1220, like the images (the map must hold it, and
+            without `image_size` be at most the largest KITTI image, `LARGEST_IMAGE`).
+        image_size: (rows, cols) of the frame's image, when known: the map must be of
+            that size or the crop's.
 
     Returns:
         float32 (H, W); cropped to 370 x 1220 like the images when `crop`.
@@ -425,19 +550,32 @@ def read_depth(path: str | os.PathLike, crop: bool = True) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise KittiFormatError(f"{path}: depth map not found")
+    if path.stat().st_size == 0:
+        raise KittiFormatError(f"{path}: empty file (0 bytes), not a numpy .npy depth map")
     try:
         depth = np.load(path, allow_pickle=False)
-    except ValueError as exc:
-        raise KittiFormatError(f"{path}: not a numpy .npy array ({exc})") from None
+    except (ValueError, EOFError, OSError) as exc:  # a truncated, pickled or foreign file
+        raise KittiFormatError(f"{path}: not a numpy .npy array ({type(exc).__name__}: {exc})") from None
+    if not isinstance(depth, np.ndarray):  # np.load opens an .npz archive as a mapping of arrays
+        depth.close()
+        raise KittiFormatError(f"{path}: an .npz archive, not a .npy array (save the depth map with np.save)")
     if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.floating):
         raise KittiFormatError(f"{path}: expected a float (H, W) depth map, got {depth.dtype} {depth.shape}")
+    h, w = IMAGE_CROP
+    if image_size is not None and depth.shape not in (tuple(image_size), IMAGE_CROP):
+        raise KittiFormatError(f"{path}: depth is {depth.shape[0]}x{depth.shape[1]}, its image "
+                               f"{image_size[0]}x{image_size[1]}: a depth map must be at the image's "
+                               f"resolution (or the {h}x{w} crop)")
+    if crop and (depth.shape[0] < h or depth.shape[1] < w):
+        raise KittiFormatError(f"{path}: depth is {depth.shape}, smaller than the {h}x{w} crop")
+    if crop and image_size is None and (depth.shape[0] > LARGEST_IMAGE[0] or depth.shape[1] > LARGEST_IMAGE[1]):
+        raise KittiFormatError(f"{path}: depth is {depth.shape[0]}x{depth.shape[1]}, larger than any KITTI image "
+                               f"({LARGEST_IMAGE[0]}x{LARGEST_IMAGE[1]}), so its top-left corner would be no crop "
+                               f"of its image: a depth map must be at the image's resolution (or the {h}x{w} crop)")
     depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
     if (depth < 0).any():
         raise KittiFormatError(f"{path}: depth holds negative values")
     if crop:
-        h, w = IMAGE_CROP
-        if depth.shape[0] < h or depth.shape[1] < w:
-            raise KittiFormatError(f"{path}: depth is {depth.shape}, smaller than the {h}x{w} crop")
         depth = depth[:h, :w]
     return np.ascontiguousarray(depth)
 
@@ -461,9 +599,36 @@ def write_depth(path: str | os.PathLike, depth: np.ndarray, dtype=np.float32) ->
 # Layout
 
 
+def sequence_name(sequence: str | int) -> str:
+    """The folder name of a sequence given as 8, "8" or "08": "08" (other names as given).
+
+    Raises:
+        ValueError: an id that is not a plain folder name ("", "..", "a/b").
+    """
+    name = str(sequence).strip()
+    if name.isdigit():
+        return f"{int(name):02d}"
+    if not name or name in (".", "..") or any(c in name for c in "/\\"):
+        raise ValueError(f"sequence {sequence!r}: not a sequence id (e.g. 08)")
+    return name
+
+
+def sequence_names(sequences) -> list[str]:
+    """`sequence_name` of each id, in order; an id given twice (8 and "08", say) is an error,
+    since it would count its frames twice."""
+    if isinstance(sequences, (str, int)):
+        sequences = [sequences]
+    names = [sequence_name(s) for s in sequences]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"sequences {list(sequences)}: {', '.join(twice)} given more than once (its frames would "
+                         "count twice)")
+    return names
+
+
 def sequence_dir(root: str | os.PathLike, sequence: str | int) -> Path:
     """ROOT/sequences/XX for a sequence given as 8 or "08"."""
-    return Path(root) / "sequences" / (f"{int(sequence):02d}" if str(sequence).isdigit() else str(sequence))
+    return Path(root) / "sequences" / sequence_name(sequence)
 
 
 def frame_name(frame: int) -> str:
@@ -487,17 +652,54 @@ def frame_path(root: str | os.PathLike, sequence: str | int, folder: str, frame:
     return sequence_dir(root, sequence) / folder / f"{frame_name(frame)}{suffix}"
 
 
+def existing_sequence_dir(root: str | os.PathLike, sequence: str | int) -> Path:
+    """ROOT/sequences/XX, checked: a missing sequences/ folder and a missing sequence are
+    told apart."""
+    if not (Path(root) / "sequences").is_dir():
+        raise FileNotFoundError(f"{root}: no sequences/ folder (is this a SemanticKITTI root?)")
+    seq_dir = sequence_dir(root, sequence)
+    if not seq_dir.is_dir():
+        raise FileNotFoundError(f"{seq_dir}: sequence not found")
+    return seq_dir
+
+
+_FRAME_STEM = re.compile(r"[0-9]{6}")
+
+
+def frame_files(folder: str | os.PathLike, suffix: str) -> list[int]:
+    """Frame indices of the FOLDER/NNNNNN.SUFFIX files, sorted.
+
+    Every frame file of the layout has a six-digit name. Another file with that suffix
+    (`5.label` beside `000005.label`, `000005 (copy).label`) is refused: read as a frame
+    it would count twice or land on a wrong frame, and skipped it would hide a folder that
+    is not what it seems. Hidden files (a leading dot) are ignored.
+    """
+    folder = Path(folder)
+    frames, strays = [], []
+    for p in folder.glob(f"*{suffix}"):
+        if p.name.startswith("."):
+            continue
+        stem = p.name[: -len(suffix)]
+        (frames if _FRAME_STEM.fullmatch(stem) else strays).append(p)
+    if strays:
+        names = ", ".join(sorted(p.name for p in strays)[:5])
+        raise KittiFormatError(f"{folder}: {len(strays)} file(s) not named NNNNNN{suffix} (six digits): {names}; "
+                               "move them out of the folder")
+    return sorted(int(p.name[:6]) for p in frames)
+
+
 def has_labels(root: str | os.PathLike, sequence: str | int) -> bool:
     """True when the sequence has a voxels/ folder (a labelled split)."""
     return (sequence_dir(root, sequence) / VOXELS).is_dir()
 
 
 def labelled_frames(root: str | os.PathLike, sequence: str | int) -> list[int]:
-    """Frame indices that have a `voxels/NNNNNN.label`, sorted."""
-    vox = sequence_dir(root, sequence) / VOXELS
+    """Frame indices that have a `voxels/NNNNNN.label`, sorted (`frame_files`: a `.label`
+    without a six-digit name is an error)."""
+    vox = existing_sequence_dir(root, sequence) / VOXELS
     if not vox.is_dir():
-        raise KittiFormatError(f"{vox}: no voxels/ folder (is this a SemanticKITTI SSC root?)")
-    return sorted(int(p.stem) for p in vox.glob("*.label") if p.stem.isdigit())
+        raise KittiFormatError(f"{vox}: no voxels/ folder (the ground truth of a labelled sequence)")
+    return frame_files(vox, ".label")
 
 
 def downsample_target(target: np.ndarray, factor: int = 2) -> np.ndarray:

@@ -19,6 +19,8 @@ like the paper's Table 1.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -27,7 +29,7 @@ from voxformer_edu.grid import BENCHMARK_GRID, RANGES_M
 
 __all__ = [
     "RANGES", "DEFAULT_RANGES", "crop_to_range", "SSCMetrics", "RangeMetrics", "voxel_errors", "evaluate_predictions",
-    "results_to_json", "format_results", "PAPER_TABLE1",
+    "check_scored", "results_to_json", "format_results", "PAPER_TABLE1",
 ]
 
 # Range (metres ahead of the car) -> ((x_start, x_stop), (y_start, y_stop)) in voxel
@@ -264,16 +266,18 @@ def evaluate_predictions(dataset_root, predictions_root, sequences, ranges=DEFAU
         ranges: keys of `RANGES` to score.
 
     Returns:
-        {range_m: `SSCMetrics.compute()` dict}, smallest range first.
+        {range_m: `SSCMetrics.compute()` dict}, smallest range first. A range in which
+        no voxel is scored (every target 255) scores 0 and is named in a warning.
 
     Raises:
         KittiFormatError: a sequence without labelled frames, a missing ground-truth
             `.invalid` or prediction file (never skipped), a file of the wrong size, a raw
-            id SemanticKITTI does not define, or a predicted raw id without a class
-            (1, 52, 99 map to 255, which is not a prediction).
+            id SemanticKITTI does not define, a predicted raw id without a class
+            (1, 52, 99 map to 255, which is not a prediction), or a split in which no
+            voxel is scored at all.
+        ValueError: a sequence given twice (its frames would count twice).
     """
-    if isinstance(sequences, (str, int)):
-        sequences = [sequences]
+    sequences = kitti.sequence_names(sequences)
     metrics = RangeMetrics(ranges)
     for sequence in sequences:
         frames = kitti.labelled_frames(dataset_root, sequence)
@@ -299,7 +303,26 @@ def evaluate_predictions(dataset_root, predictions_root, sequences, ranges=DEFAU
                     f"SSC class (they map to {kitti.IGNORE}); export a class for every voxel"
                 )
             metrics.add_batch(prediction, target)
-    return metrics.compute()
+    results = metrics.compute()
+    check_scored(results, f"{dataset_root}, sequences {', '.join(sequences)}")
+    return results
+
+
+def check_scored(results: dict, split: str) -> None:
+    """Refuse scores of a split in which no voxel is scored (0/0, printed as 0.00), and warn
+    of a range without scored voxels (its 0.00 is no score either).
+
+    Args:
+        results: {range_m: `SSCMetrics.compute()` dict}.
+        split: what was scored, for the messages.
+    """
+    empty = [r for r, s in results.items() if s["n_voxels"] == 0]
+    if len(empty) == len(results):
+        raise kitti.KittiFormatError(f"{split}: no voxel is scored (every target voxel is 255, invalid or "
+                                     "unlabelled): there is nothing to score")
+    if empty:
+        warnings.warn(f"{split}: no voxel is scored within {', '.join(f'{r:g} m' for r in empty)}; "
+                      "those ranges' 0.00 are no score", stacklevel=3)
 
 
 def format_results(results: dict) -> str:

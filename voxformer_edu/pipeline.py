@@ -25,7 +25,7 @@ from torch.utils.data import Dataset, default_collate
 from tqdm import tqdm
 
 from voxformer_edu import geometry, kitti
-from voxformer_edu.checkpoint import load_checkpoint, load_model, model_from_checkpoint
+from voxformer_edu.checkpoint import load_checkpoint, load_model, model_from_checkpoint, resolve_recorded_path
 from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.distributed import World, default_device, sum_over_ranks
 from voxformer_edu.geometry import Camera
@@ -152,6 +152,9 @@ def predict_frame(stage2: nn.Module, images, calib: dict, depth: np.ndarray, sta
     crops = np.stack([_crop(image, f"images[{t}]") for t, image in enumerate(images)])  # (T, 370, 1220, 3)
     if crops.dtype != np.uint8 or crops.shape[-1] != 3:
         raise ValueError(f"predict_frame: images must be uint8 RGB (H, W, 3), got {crops.dtype} {crops.shape[1:]}")
+    if np.shape(depth)[:2] not in (np.shape(images[0])[:2], kitti.IMAGE_CROP):  # a larger map is no crop of it
+        raise ValueError(f"predict_frame: depth is {np.shape(depth)[:2]}, the current image {np.shape(images[0])[:2]}: "
+                         f"a depth map is at its image's resolution (or the {kitti.IMAGE_CROP} crop)")
     poses = np.tile(np.eye(4), (T, 1, 1)) if lidar_to_frame is None else np.asarray(lidar_to_frame, np.float64)
     if poses.shape != (T, 4, 4):
         raise ValueError(f"predict_frame: lidar_to_frame must be (T={T}, 4, 4), got {poses.shape}")
@@ -184,9 +187,10 @@ class Stage1Frames(Dataset):
         frames = SemanticKittiSSC(root, sequences, depth_dir=depth_dir, images=False)
         keys = ("target_1_2", "target") if full_target else ("target_1_2",)
         self.items = []
-        for i in tqdm(range(len(frames)), desc="preparing frames", unit="frame", disable=not progress):
-            item = frames[i]
-            self.items.append({"m_in": m_in_of(item), **{k: item[k] for k in keys}})
+        with tqdm(range(len(frames)), desc="preparing frames", unit="frame", disable=not progress) as bar:
+            for i in bar:  # (a bar in `with` is closed before an error's message is printed)
+                item = frames[i]
+                self.items.append({"m_in": m_in_of(item), **{k: item[k] for k in keys}})
 
     def __len__(self) -> int:
         return len(self.items)
@@ -225,7 +229,9 @@ class Stage2Frames(Dataset):
             here, from the depth maps in `depth_dir`, and kept as packed bits (32 KB a frame).
         proposals_dir: root of the files of `write_proposals` instead of `stage1`.
         depth_dir: folder of depth maps under each sequence (with `stage1`).
-        targets: read the ground truth (False for frames without labels).
+        targets: read the ground truth (False for frames without labels, or when it is not used).
+        labelled: the items are the labelled frames (True) or every 5th image (False);
+            default: `targets` (`data.SemanticKittiSSC`).
         world: the processes sharing out the M_out computation (each its rank::size frames).
         progress: show a progress bar while computing M_out.
 
@@ -235,19 +241,23 @@ class Stage2Frames(Dataset):
     """
 
     def __init__(self, root, sequences, frame_offsets=(0,), stage1: nn.Module | None = None, proposals_dir=None,
-                 depth_dir: str = kitti.DEPTH, targets: bool = True, world: World | None = None, progress: bool = True):
+                 depth_dir: str = kitti.DEPTH, targets: bool = True, world: World | None = None, progress: bool = True,
+                 labelled: bool | None = None):
         if (stage1 is None) == (proposals_dir is None):
             raise ValueError("Stage2Frames: pass exactly one source of M_out, stage1 or proposals_dir")
-        self.frames = SemanticKittiSSC(root, sequences, frame_offsets, depth_dir=None, targets=targets)
+        self.frames = SemanticKittiSSC(root, sequences, frame_offsets, depth_dir=None, targets=targets,
+                                       labelled=labelled)
         self.proposals_dir = None if proposals_dir is None else Path(proposals_dir)
         self.packed = None
         if stage1 is not None:
             world = world or World()
-            depth = SemanticKittiSSC(root, sequences, depth_dir=depth_dir, images=False, targets=targets)
+            depth = SemanticKittiSSC(root, sequences, depth_dir=depth_dir, images=False, targets=False,
+                                     labelled=self.frames.targets if labelled is None else labelled)
             packed = np.zeros((len(depth), PROPOSAL_BYTES), np.uint8)  # (n, 32768), this rank's rows filled
             mine = range(world.rank, len(depth), world.size)
-            for i in tqdm(mine, desc="stage 1 -> M_out", unit="frame", disable=not progress):
-                packed[i] = kitti.pack_bits(occupancy_of(stage1, m_in_of(depth[i])).numpy())
+            with tqdm(mine, desc="stage 1 -> M_out", unit="frame", disable=not progress) as bar:
+                for i in bar:
+                    packed[i] = kitti.pack_bits(occupancy_of(stage1, m_in_of(depth[i])).numpy())
             self.packed = sum_over_ranks(packed, world)  # every rank's rows, in every rank
 
     def __len__(self) -> int:
@@ -268,13 +278,14 @@ class Stage2Frames(Dataset):
 
 
 def _depth_items(dataset, sequences, depth_dir: str, desc: str, progress: bool):
-    """Items with depth maps (no images) of `predict_*`'s frames, sequence by sequence: the
-    labelled ones of a sequence with a voxels/ folder, else every 5th."""
-    for sequence in sequences:
-        frames = SemanticKittiSSC(dataset, [sequence], depth_dir=depth_dir, images=False,
-                                  targets=kitti.has_labels(dataset, sequence))
-        for i in tqdm(range(len(frames)), desc=f"{desc}, sequence {sequence}", unit="frame", disable=not progress):
-            yield frames[i]
+    """Items with depth maps (no images, no ground truth) of `predict_*`'s frames, sequence
+    by sequence: the labelled ones of a sequence with a voxels/ folder, else every 5th."""
+    for sequence in kitti.sequence_names(sequences):
+        frames = SemanticKittiSSC(dataset, [sequence], depth_dir=depth_dir, images=False, targets=False,
+                                  labelled=kitti.has_labels(dataset, sequence))
+        with tqdm(range(len(frames)), desc=f"{desc}, sequence {sequence}", unit="frame", disable=not progress) as bar:
+            for i in bar:
+                yield frames[i]
 
 
 @torch.no_grad()
@@ -351,24 +362,30 @@ def predict_labels(checkpoint, dataset, sequences, out, stage1_checkpoint=None, 
     stage1_checkpoint, proposals_dir = _m_out_source(state, checkpoint, stage1_checkpoint, proposals_dir)
     stage1 = None if stage1_checkpoint is None else load_model(stage1_checkpoint, device, kind="occupancy")
     written = []
-    for sequence in sequences:
+    for sequence in kitti.sequence_names(sequences):
         frames = Stage2Frames(dataset, [sequence], model.config.frame_offsets, stage1, proposals_dir, depth_dir,
-                              targets=kitti.has_labels(dataset, sequence), progress=progress)
-        for i in tqdm(range(len(frames)), desc=f"stage 2, sequence {sequence}", unit="frame", disable=not progress):
-            written.append(_write_prediction(out, model, default_collate([frames[i]])))
+                              targets=False, labelled=kitti.has_labels(dataset, sequence), progress=progress)
+        with tqdm(range(len(frames)), desc=f"stage 2, sequence {sequence}", unit="frame", disable=not progress) as bar:
+            for i in bar:
+                written.append(_write_prediction(out, model, default_collate([frames[i]])))
     return written
 
 
 def _m_out_source(state: dict, checkpoint, stage1_checkpoint, proposals_dir) -> tuple:
     """(stage1_checkpoint, proposals_dir) for a VoxFormer checkpoint: the ones given, else
-    the source it was trained with (its training config)."""
+    the source it was trained with (its training config; a relative path there is
+    relative to the checkpoint's folder, `checkpoint.resolve_recorded_path`)."""
     if stage1_checkpoint is not None and proposals_dir is not None:
         raise ValueError("pass stage1_checkpoint or proposals_dir, not both")
     if stage1_checkpoint is None and proposals_dir is None:
         trained = state.get("train_config", {})
-        stage1_checkpoint, proposals_dir = trained.get("stage1_checkpoint"), trained.get("proposals_dir")
+        stage1_checkpoint = resolve_recorded_path(trained.get("stage1_checkpoint"), checkpoint)
+        proposals_dir = resolve_recorded_path(trained.get("proposals_dir"), checkpoint)
         if stage1_checkpoint is None and proposals_dir is None:
             raise ValueError(f"{checkpoint}: says nothing of its M_out source; pass the stage-1 checkpoint")
+        if stage1_checkpoint is not None and not stage1_checkpoint.is_file():
+            raise FileNotFoundError(f"{checkpoint}: the stage-1 checkpoint it was trained with, {stage1_checkpoint}, "
+                                    "is not there; pass --stage1-checkpoint")
     return stage1_checkpoint, proposals_dir
 
 

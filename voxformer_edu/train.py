@@ -31,8 +31,13 @@ world-size samples, rank r taking every world-size-th sample of the `EpochSample
 from position r, so the batches stay a function of (seed, position) and a resumed run
 continues exactly (with the same number of processes; with another number the sample
 order still continues exactly, the dropout draws do not). Exactly means bit for bit on
-the CPU; CUDA's atomic additions (in the backward pass of grid sampling, say) are not
-deterministic, so a GPU run repeats itself only up to rounding. Only rank 0 prints and
+the CPU, at any number of threads as long as it is the same in both runs (with the same
+torch build and CPU): threaded kernels (convolutions, matrix products, elementwise ops on
+large tensors) split their work by the thread count, and another split rounds
+differently. (MKL's vector math used to break this at 2 threads in a fresh process;
+`distributed.warm_up_mkl` says why and how it no longer does.) CUDA's atomic additions
+(in the backward pass of grid sampling, say) are not deterministic, so a GPU run repeats
+itself only up to rounding. Only rank 0 prints and
 writes checkpoints; validation frames are shared out among the ranks and their
 confusion matrices summed. Without torchrun the same command trains in one process::
 
@@ -60,8 +65,9 @@ confusion matrices summed. Without torchrun the same command trains in one proce
 from __future__ import annotations
 
 import math
+import pickle
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -69,13 +75,15 @@ import torch.distributed as tdist
 from tqdm import tqdm
 
 from voxformer_edu import distributed, kitti, losses
-from voxformer_edu.checkpoint import MODELS, build_model, load_checkpoint, model_config, save_checkpoint
+from voxformer_edu.checkpoint import (MODELS, _first_line, build_model, load_checkpoint, model_config, portable_path,
+                                     resolve_recorded_path, save_checkpoint)
 from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.distributed import World
 from voxformer_edu.evaluation import evaluate_ssc, evaluate_stage1, scalar_scores
 from voxformer_edu.pipeline import Stage1Frames, Stage2Frames, camera_of, load_model
 
-__all__ = ["TrainConfig", "CLASS_WEIGHTS", "check_config", "lr_at", "EpochSampler", "stage2_class_weights", "train"]
+__all__ = ["TrainConfig", "CLASS_WEIGHTS", "ConfigError", "check_config", "canonical_config", "recorded_config",
+           "lr_at", "EpochSampler", "stage2_class_weights", "make_optimizer", "TrainingDiverged", "train"]
 
 CLASS_WEIGHTS = ("semantickitti", "dataset")  # the sources of Eq. 6's class weights
 
@@ -128,25 +136,110 @@ class TrainConfig:
         return cls(**{"preset": "tiny", "class_weights": "dataset", **overrides})
 
 
+class ConfigError(ValueError):
+    """A `TrainConfig` field holds a value the trainer refuses; `field` names it, and the
+    message names it as "TrainConfig.<field>" (the command line shows its option there,
+    `--grad-clip` for grad_clip)."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+
+
+def _check_number(cfg: TrainConfig, name: str, low: float, strict: bool, integer: bool = False,
+                  infinite: bool = False, high: float | None = None, hint: str = "") -> None:
+    value = getattr(cfg, name)
+    kind = "an integer" if integer else "a number"
+    is_number = isinstance(value, int) if integer else isinstance(value, (int, float))
+    ok = is_number and not isinstance(value, bool) and not math.isnan(value)
+    ok = ok and (value > low if strict else value >= low) and (infinite or math.isfinite(value))
+    ok = ok and (high is None or value <= high)
+    if not ok:
+        bound = f"{'>' if strict else '>='} {low:g}" + (f" and <= {high:g}" if high is not None else "")
+        raise ConfigError(name, f"TrainConfig.{name} must be {kind} {bound}, got {value!r}{hint}")
+
+
 def check_config(cfg: TrainConfig) -> None:
-    """Errors that would otherwise surface late (after the data is prepared), by field."""
+    """Errors that would otherwise surface late (after the data is prepared), or never (a
+    setting that trains silently wrong: a negative gradient clip ascends the loss, a NaN
+    one writes NaN weights), by field (`ConfigError`)."""
     if cfg.model not in MODELS:
-        raise ValueError(f"TrainConfig.model must be one of {list(MODELS)}, got {cfg.model!r}")
+        raise ConfigError("model", f"TrainConfig.model must be one of {list(MODELS)}, got {cfg.model!r}")
     if cfg.class_weights not in CLASS_WEIGHTS:
-        raise ValueError(f"TrainConfig.class_weights must be one of {CLASS_WEIGHTS}, got {cfg.class_weights!r}")
-    model_config(cfg.model, cfg.preset, cfg.pretrained)  # the preset exists (and takes `pretrained`)
+        raise ConfigError("class_weights",
+                          f"TrainConfig.class_weights must be one of {CLASS_WEIGHTS}, got {cfg.class_weights!r}")
+    try:
+        model_config(cfg.model, cfg.preset, cfg.pretrained)  # the preset exists (and takes `pretrained`)
+    except ValueError as exc:
+        field = "pretrained" if "pretrained" in str(exc) else "preset"
+        raise ConfigError(field, f"TrainConfig.{field}: {exc}") from None
+    for name in ("steps", "batch_size", "checkpoint_every", "val_every"):
+        _check_number(cfg, name, 1, strict=False, integer=True)
+    for name in ("warmup_steps", "seed"):
+        _check_number(cfg, name, 0, strict=False, integer=True)
+    _check_number(cfg, "lr", 0, strict=True)
+    _check_number(cfg, "weight_decay", 0, strict=False)
+    _check_number(cfg, "min_lr_ratio", 0, strict=False, high=1)
+    _check_number(cfg, "grad_clip", 0, strict=True, infinite=True, hint=" (inf: no clipping)")
+    if cfg.pos_weight is not None:
+        _check_number(cfg, "pos_weight", 0, strict=True)
+    for name in ("train_sequences", "val_sequences"):
+        try:
+            kitti.sequence_names(getattr(cfg, name))
+        except ValueError as exc:
+            raise ConfigError(name, f"TrainConfig.{name}: {exc}") from None
+    if not cfg.train_sequences:
+        raise ConfigError("train_sequences", "TrainConfig.train_sequences: no sequence to train on")
     row = MODELS[cfg.model]
     if row.stage == 1:
         extra = [name for name in ("stage1_checkpoint", "proposals_dir") if getattr(cfg, name) is not None]
         if extra:
-            raise ValueError(f"TrainConfig: {extra} apply to VoxFormer only (model {cfg.model!r} reads M_in)")
+            raise ConfigError(extra[0],
+                              f"TrainConfig: {extra} apply to VoxFormer only (model {cfg.model!r} reads M_in)")
         if row.semantic and cfg.pos_weight is not None:
-            raise ValueError("TrainConfig.pos_weight: the occupancy BCE's weight; LMSCNet* trains with stage 2's loss")
+            raise ConfigError("pos_weight", "TrainConfig.pos_weight: the occupancy BCE's weight; LMSCNet* trains "
+                                            "with stage 2's loss")
         return
     if cfg.pos_weight is not None:
-        raise ValueError("TrainConfig.pos_weight applies to the occupancy network only")
+        raise ConfigError("pos_weight", "TrainConfig.pos_weight applies to the occupancy network only")
     if (cfg.stage1_checkpoint is None) == (cfg.proposals_dir is None):
-        raise ValueError("TrainConfig: VoxFormer needs exactly one source of M_out, stage1_checkpoint or proposals_dir")
+        raise ConfigError("stage1_checkpoint", "TrainConfig: VoxFormer needs exactly one source of M_out, "
+                                               "stage1_checkpoint or proposals_dir")
+
+
+_PATHS = ("dataset", "out", "stage1_checkpoint", "proposals_dir", "pretrained")  # the fields that name files
+
+
+def canonical_config(cfg: TrainConfig) -> TrainConfig:
+    """`cfg` with one spelling for each value: sequence ids as folder names ("0" and "00"
+    are "00") and paths absolute, so that a resumed run given a relative path or sequence
+    "8" is the same run."""
+    paths = {k: None if getattr(cfg, k) is None else str(Path(getattr(cfg, k)).resolve()) for k in _PATHS}
+    return replace(cfg, train_sequences=tuple(kitti.sequence_names(cfg.train_sequences)),
+                   val_sequences=tuple(kitti.sequence_names(cfg.val_sequences)), **paths)
+
+
+def recorded_config(cfg: TrainConfig) -> dict:
+    """The training config as a checkpoint in `cfg.out` stores it: the canonical config,
+    with the stage-1 checkpoint and proposals as `checkpoint.portable_path`s, so that
+    `predict` and `evaluate` find them from any working directory."""
+    values = asdict(cfg)
+    for name in ("stage1_checkpoint", "proposals_dir"):
+        if values[name] is not None:
+            values[name] = portable_path(values[name], cfg.out)
+    return values
+
+
+def _saved_config(state: dict, path: Path) -> TrainConfig:
+    """The canonical config of a checkpoint's training (paths resolved against its folder)."""
+    try:
+        values = dict(state["train_config"])
+        for name in ("stage1_checkpoint", "proposals_dir"):
+            if values.get(name) is not None:
+                values[name] = str(resolve_recorded_path(values[name], path))
+        return canonical_config(TrainConfig(**values))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: its train_config is not one of this version ({exc})") from None
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -225,15 +318,31 @@ def target_key(model) -> str:
 
 
 # ----------------------------------------------------------------------------------------
+def make_optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW over the trainable parameters of `net`, at `cfg`'s learning rate and weight decay."""
+    return torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=cfg.lr,
+                             weight_decay=cfg.weight_decay)
+
+
+class TrainingDiverged(ValueError):
+    """The loss or the gradient norm of a step is not finite: the step is not taken and
+    nothing of it is written."""
+
+
 def train(cfg: TrainConfig, resume: bool = False, stop_at: int | None = None, progress: bool = True,
-          device: str | None = None, workers: int = 0) -> dict:
+          device: str | None = None, workers: int = 0, overwrite: bool = False) -> dict:
     """Train `cfg.model`; return the last checkpoint's training state and "model", its state dict.
 
     Under torchrun every process calls this (see the module docstring); each returns its
     own replica's state, identical on every rank.
 
+    Before any compute the output folder is checked: it must be writable, it is locked
+    for this run (`kitti.FolderLock`: a second training into it stops at once), and it
+    may hold another run only with `resume` (continue it) or `overwrite` (replace it).
+
     Args:
-        cfg: the run's configuration.
+        cfg: the run's configuration (paths and sequence ids in any spelling: the run
+            uses `canonical_config(cfg)`).
         resume: continue from `cfg.out/checkpoint.pt` (saved with the same config).
         stop_at: leave after this step with a checkpoint, as an interrupted run would
             (the schedule still runs to `cfg.steps`; resume to finish).
@@ -243,14 +352,50 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: int | None = None, pr
             available or `device` is "cpu".
         workers: DataLoader worker processes reading the stage-2 images (0: in this
             process); they change nothing in the result.
+        overwrite: replace the run in `cfg.out` (its checkpoint.pt and model.pt are
+            removed before the first step).
+
+    Raises:
+        ConfigError: a field of `cfg` the trainer refuses (`check_config`).
+        TrainingDiverged: a step's loss or gradient norm is not finite.
+        OSError: the output folder cannot be written or is in use by another training.
+        ValueError: a run in `cfg.out` (neither `resume` nor `overwrite`), or a
+            checkpoint to resume that does not match `cfg`.
     """
     check_config(cfg)
+    if not isinstance(workers, int) or workers < 0:
+        raise ValueError(f"workers must be an integer >= 0, got {workers!r}")
+    if resume and overwrite:
+        raise ValueError("resume continues the run in the output folder, overwrite replaces it: not both")
+    cfg = canonical_config(cfg)
     world = distributed.setup_world(device)
+    lock = kitti.FolderLock(cfg.out, "training output folder") if world.main else None
     try:
+        if lock is not None:
+            lock.acquire()  # writable, and no other training writes there
+        _check_out(Path(cfg.out), resume, overwrite, world)
         return _train(cfg, world, resume, stop_at, progress and world.main, workers)
     finally:
+        if lock is not None:
+            lock.release()
         if world.owns_group:
             tdist.destroy_process_group()
+
+
+def _check_out(out: Path, resume: bool, overwrite: bool, world: World) -> None:
+    """A run in `out` is continued (`resume`) or replaced (`overwrite`), never silently."""
+    held = [name for name in ("checkpoint.pt", "model.pt") if (out / name).exists()]
+    if resume:
+        if not (out / "checkpoint.pt").is_file():
+            raise FileNotFoundError(f"{out / 'checkpoint.pt'}: checkpoint not found (nothing to resume)")
+        return
+    if held and not overwrite:
+        raise ValueError(f"{out}: holds a run ({', '.join(held)}); continue it with --resume, or replace it "
+                         "with --overwrite")
+    if held and world.main:
+        for name in held:
+            (out / name).unlink()
+    distributed.barrier(world)
 
 
 def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, progress: bool, workers: int) -> dict:
@@ -258,22 +403,35 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
 
     # 1. The model (the same initialisation on every rank) and its optimiser.
     torch.manual_seed(cfg.seed)
-    net = build_model(cfg.model, model_config(cfg.model, cfg.preset, cfg.pretrained)).to(device)
+    try:
+        net = build_model(cfg.model, model_config(cfg.model, cfg.preset, cfg.pretrained)).to(device)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, AttributeError, TypeError, ValueError) as exc:
+        if cfg.pretrained is None:
+            raise
+        raise ConfigError("pretrained", f"TrainConfig.pretrained {cfg.pretrained}: not torchvision ResNet-50 "
+                                        f"weights ({_first_line(exc)})") from None
     if world.rank > 0:  # rank 0 keeps a single process's stream; the others draw their own dropout
         torch.manual_seed(cfg.seed + 1_000_003 * world.rank)
-    optimizer = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=cfg.lr,
-                                  weight_decay=cfg.weight_decay)
+    optimizer = make_optimizer(net, cfg)
     step, samples, history, state = 0, 0, [], None  # samples: position in the global sample order
     if resume:
-        state = load_checkpoint(out / "checkpoint.pt")
-        if "train_config" not in state or "optimizer" not in state:
-            raise ValueError(f"{out / 'checkpoint.pt'}: a finished model without training state; nothing to resume")
-        saved = asdict(TrainConfig(**state["train_config"]))
-        if saved != asdict(cfg):
-            changed = sorted(k for k in saved if saved[k] != asdict(cfg)[k])
-            raise ValueError(f"{out / 'checkpoint.pt'}: saved with a different config ({changed}); resume needs the same")
-        net.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
+        path = out / "checkpoint.pt"
+        state = load_checkpoint(path)
+        missing = [k for k in ("train_config", "optimizer", "step", "samples", "history", "rng") if k not in state]
+        if missing:
+            raise ValueError(f"{path}: a finished model or a foreign file without training state (no {missing}); "
+                             "nothing to resume")
+        saved = asdict(_saved_config(state, path))
+        now = asdict(cfg)
+        changed = sorted(k for k in saved if k != "out" and saved[k] != now[k])  # the folder may have moved
+        if changed:
+            raise ValueError(f"{path}: saved with a different config ({changed}); resume needs the same")
+        try:
+            net.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: its weights or optimiser state do not fit this model ({_first_line(exc)})") \
+                from None
         step, samples, history = state["step"], state["samples"], list(state["history"])
 
     # 2. The data: M_in and targets (stage-1 models); images, M_out and targets (VoxFormer).
@@ -310,60 +468,67 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
 
     def training_state() -> dict:
         distributed.check_replicas(net, world)
-        state = {"train_config": asdict(cfg), "optimizer": optimizer.state_dict(), "rng": distributed.gather_rng(world),
-                 "world_size": world.size, "step": step, "samples": samples, "history": history}
+        state = {"train_config": recorded_config(cfg), "optimizer": optimizer.state_dict(),
+                 "rng": distributed.gather_rng(world), "world_size": world.size, "step": step, "samples": samples,
+                 "history": history}
         if weights is not None:
             state["class_weights"] = weights.cpu()
         return state
 
     # 4. The loop.
     model.train()
-    bar = tqdm(total=cfg.steps, initial=step, desc=cfg.model, unit="step", disable=not progress)
-    t0, start = time.perf_counter(), step
-    last = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
-    payload = None
-    while step < last:
-        batch = next(batches)
-        for group in optimizer.param_groups:
-            group["lr"] = lr_at(step, cfg)
-        target = batch[key].to(device, non_blocking=True)
-        if row.stage == 1:
-            logits = model(batch["m_in"].to(device, non_blocking=True))
-        else:
-            logits = model(batch["images"].to(device, non_blocking=True), camera_of(batch),
-                           batch["m_out"].to(device, non_blocking=True))
-        if row.semantic:
-            parts = losses.ssc_loss(logits, target, weights)
-        else:
-            parts = {"loss": losses.occupancy_bce_loss(logits, target, pos_weight=cfg.pos_weight)}
-        optimizer.zero_grad(set_to_none=True)
-        parts["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-        optimizer.step()
-        step, samples = step + 1, samples + cfg.batch_size * world.size
-        logged = distributed.mean_over_ranks(torch.stack(list(parts.values())), world).tolist()  # the step's loss, all ranks
-        history.append({"step": step, **dict(zip(parts, logged))})
-        bar.update(1)
-        rate = cfg.batch_size * world.size * (step - start) / (time.perf_counter() - t0)
-        bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", samples_per_s=f"{rate:.2f}")
-        if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
-            distributed.broadcast_buffers(net, world)
-            if row.semantic:
-                scores = scalar_scores(evaluate_ssc(net, val_set, world=world), ("iou", "precision", "recall", "miou"))
+    with tqdm(total=cfg.steps, initial=step, desc=cfg.model, unit="step", disable=not progress) as bar:
+        t0, start = time.perf_counter(), step
+        last = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
+        payload = None
+        while step < last:
+            batch = next(batches)
+            for group in optimizer.param_groups:
+                group["lr"] = lr_at(step, cfg)
+            target = batch[key].to(device, non_blocking=True)
+            if row.stage == 1:
+                logits = model(batch["m_in"].to(device, non_blocking=True))
             else:
-                scores = scalar_scores(evaluate_stage1(net, val_set, world=world)["m_out"])
-            history.append({"step": step, "val": scores})
-            line = ", ".join(f"{r} m {100 * s['iou']:.2f}" for r, s in scores.items())
+                logits = model(batch["images"].to(device, non_blocking=True), camera_of(batch),
+                               batch["m_out"].to(device, non_blocking=True))
             if row.semantic:
-                line += f"; mIoU {100 * scores['51.2']['miou']:.2f}"
-            if world.main:
-                bar.write(f"step {step}: val IoU {line}")
-        if step % cfg.checkpoint_every == 0 or step == last:
-            payload = training_state()
-            if world.main:
-                save_checkpoint(out / "checkpoint.pt", net, **payload)
-            distributed.barrier(world)  # no rank goes on before the file is there
-    bar.close()
+                parts = losses.ssc_loss(logits, target, weights)
+            else:
+                parts = {"loss": losses.occupancy_bce_loss(logits, target, pos_weight=cfg.pos_weight)}
+            optimizer.zero_grad(set_to_none=True)
+            parts["loss"].backward()
+            norm = float(torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip))  # the same on every rank
+            logged = distributed.mean_over_ranks(torch.stack(list(parts.values())), world).tolist()  # all ranks' loss
+            if not (math.isfinite(logged[0]) and math.isfinite(norm)):  # never a step on NaN: it would write NaN weights
+                saved = payload["step"] if payload is not None else (state["step"] if state is not None else None)
+                raise TrainingDiverged(f"step {step + 1}: the loss is {logged[0]:.4g} and the gradient norm "
+                                       f"{norm:.4g}; training diverged and stops before the step (last checkpoint: "
+                                       f"{'none' if saved is None else f'step {saved}'}); lower the learning rate "
+                                       "or check the data")
+            optimizer.step()
+            step, samples = step + 1, samples + cfg.batch_size * world.size
+            history.append({"step": step, **dict(zip(parts, logged))})
+            bar.update(1)
+            rate = cfg.batch_size * world.size * (step - start) / (time.perf_counter() - t0)
+            bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", samples_per_s=f"{rate:.2f}")
+            if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+                distributed.broadcast_buffers(net, world)
+                if row.semantic:
+                    scores = scalar_scores(evaluate_ssc(net, val_set, world=world),
+                                           ("iou", "precision", "recall", "miou"))
+                else:
+                    scores = scalar_scores(evaluate_stage1(net, val_set, world=world)["m_out"])
+                history.append({"step": step, "val": scores})
+                line = ", ".join(f"{r} m {100 * s['iou']:.2f}" for r, s in scores.items())
+                if row.semantic:
+                    line += f"; mIoU {100 * scores['51.2']['miou']:.2f}"
+                if world.main:
+                    bar.write(f"step {step}: val IoU {line}")
+            if step % cfg.checkpoint_every == 0 or step == last:
+                payload = training_state()
+                if world.main:
+                    save_checkpoint(out / "checkpoint.pt", net, **payload)
+                distributed.barrier(world)  # no rank goes on before the file is there
     final = payload if payload is not None and payload["step"] == step else training_state()
     if step == cfg.steps and world.main:  # the finished model, without optimiser state
         save_checkpoint(out / "model.pt", net, **{k: final[k] for k in ("train_config", "step", "history")})

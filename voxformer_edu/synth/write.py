@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import secrets
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +21,14 @@ __all__ = ["generate_sequence", "generate"]
 
 
 def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, config: SynthConfig | None = None,
-                      progress: bool = True, stereo: bool = False, labelled_only: bool = False) -> Path:
+                      progress: bool = True, stereo: bool = False, labelled_only: bool = False,
+                      overwrite: bool = False) -> Path:
     """Render one sequence into OUT/sequences/XX in SemanticKITTI's layout.
+
+    The sequence is rendered into a hidden folder beside XX (locked against a second
+    writer of the same sequence, `kitti.FolderLock`) and renamed into place when it is
+    complete: OUT/sequences/XX is never half written, and never a mix of two runs. An
+    existing XX is refused unless `overwrite`, which replaces it as a whole.
 
     Writes calib.txt (KITTI sequence 00), poses.txt, times.txt (0.1 s steps), every
     frame's image_2/ and image_3/ PNGs, and for every 5th frame (0, 5, 10, ...) the
@@ -37,15 +46,48 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
         stereo: also write the stereo depth of every labelled frame.
         labelled_only: render only the labelled frames (every 5th), the same bytes as in a
             full sequence: enough for stage 1 and VoxFormer-S, not for VoxFormer-T.
+        overwrite: replace an existing OUT/sequences/XX (else it is an error).
 
     Returns:
         Path of the sequence folder.
     """
+    _check_sequence_ids([sequence_id])
+    final = kitti.sequence_dir(out_root, int(sequence_id))
+    with kitti.FolderLock(final.parent, "dataset's sequences folder", name=f".{final.name}.lock"):
+        _refuse_existing(final, overwrite)
+        partial = final.with_name(f".{final.name}.partial-{os.getpid()}-{secrets.token_hex(4)}")
+        try:
+            _render_sequence(partial, sequence_id, n_frames, seed, config, progress, stereo, labelled_only)
+            if final.exists():  # overwrite: the old sequence goes as a whole, after the new one is complete
+                old = final.with_name(f".{final.name}.old-{os.getpid()}-{secrets.token_hex(4)}")
+                final.rename(old)
+                partial.rename(final)
+                shutil.rmtree(old)
+            else:
+                partial.rename(final)
+        finally:
+            if partial.exists():
+                shutil.rmtree(partial)
+    return final
+
+
+def _check_sequence_ids(ids) -> None:
+    bad = [int(i) for i in ids if not 0 <= int(i) <= 99]
+    if bad:
+        raise ValueError(f"generate_sequence: sequence_id must lie in 0..99, got {bad[0]}")
+
+
+def _refuse_existing(seq_dir: Path, overwrite: bool) -> None:
+    if not overwrite and seq_dir.exists() and (not seq_dir.is_dir() or any(seq_dir.iterdir())):
+        raise FileExistsError(f"{seq_dir}: the sequence exists; writing into it would mix two sequences (pass "
+                              "--overwrite to replace it, or --first to write other sequence ids)")
+
+
+def _render_sequence(seq_dir: Path, sequence_id: int, n_frames: int, seed: int, config, progress: bool,
+                     stereo: bool, labelled_only: bool) -> None:
+    """Write the files of `generate_sequence` into `seq_dir`."""
     cfg = config or SynthConfig()
     calib = kitti.sequence_00_calibration()
-    if not 0 <= int(sequence_id) <= 99:
-        raise ValueError(f"generate_sequence: sequence_id must lie in 0..99, got {sequence_id}")
-    seq_dir = kitti.sequence_dir(out_root, int(sequence_id))
     scene = make_scene(seed, sequence_id, n_frames, cfg)
     kitti.write_calib(seq_dir / "calib.txt", calib)
     kitti.write_poses(seq_dir / "poses.txt", scene.camera_poses())
@@ -66,20 +108,27 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
             kitti.write_bin(seq_dir / "voxels" / f"{name}.occluded", gt.occluded)
             if stereo:  # on the pixels just written: PNG is lossless
                 kitti.write_depth(seq_dir / "depth" / f"{name}.npy", stereo_depth(left, right, calib["P2"], calib["P3"]))
-    return seq_dir
 
 
 def generate(out_root, n_sequences: int, n_frames: int, seed: int, first_sequence: int = 0,
              config: SynthConfig | None = None, progress: bool = True, stereo: bool = False,
-             labelled_only: bool = False) -> list[Path]:
+             labelled_only: bool = False, overwrite: bool = False) -> list[Path]:
     """Render sequences first_sequence .. first_sequence + n_sequences - 1 (see
     `generate_sequence`); each is seeded from (seed, its id), so any subset can be
     regenerated alone and comes out bit for bit the same.
+
+    Every id is checked (0..99, and not an existing sequence unless `overwrite`) before
+    the first is rendered, so a bad range writes nothing.
 
     Returns:
         list of the sequence folders.
     """
     if n_sequences < 1 or n_frames < 1:
         raise ValueError(f"generate: n_sequences and n_frames must be >= 1, got {n_sequences}, {n_frames}")
-    return [generate_sequence(out_root, first_sequence + i, n_frames, seed, config, progress, stereo, labelled_only)
-            for i in range(n_sequences)]
+    ids = [first_sequence + i for i in range(n_sequences)]
+    _check_sequence_ids(ids)
+    for i in ids:
+        _refuse_existing(kitti.sequence_dir(out_root, i), overwrite)
+    kitti.check_writable(Path(out_root) / "sequences", "dataset")
+    return [generate_sequence(out_root, i, n_frames, seed, config, progress, stereo, labelled_only, overwrite)
+            for i in ids]
