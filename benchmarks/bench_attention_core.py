@@ -28,14 +28,12 @@ import json
 import math
 import os
 import statistics
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-from measure import machine, peak_mb, reset_peak
+from measure import in_child, machine, peak_mb, reset_peak
 
 from voxformer_edu import attention_core
 
@@ -108,14 +106,7 @@ def cost(case: str, formulation: str, device: str, repeats: int) -> dict:
 
 def measure(task: dict, args) -> dict:
     """One child process per measurement; never more than one at a time."""
-    cmd = [sys.executable, __file__, "--child", json.dumps(task), "--threads", str(args.threads),
-           "--repeats", str(args.repeats)]
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
-    lines = done.stdout.strip().splitlines()
-    if done.returncode != 0 or not lines:
-        why = f"signal {-done.returncode}" if done.returncode < 0 else f"exit {done.returncode}"
-        return {"error": f"failed ({why}): {done.stderr.strip().splitlines()[-1:] or ''}"}
-    return json.loads(lines[-1])
+    return in_child(__file__, "--child", json.dumps(task), "--threads", str(args.threads), "--repeats", str(args.repeats))
 
 
 # ----------------------------------------------------------------------------------------

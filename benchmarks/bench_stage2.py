@@ -24,15 +24,13 @@ import json
 import os
 import resource
 import statistics
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from measure import machine, peak_mb, reset_peak
+from measure import in_child, machine, peak_mb, reset_peak
 
 from voxformer_edu import geometry, kitti, losses, model, pipeline, queries
 from voxformer_edu.attention import deformable_attention_core, deformable_attention_core_3d
@@ -174,14 +172,7 @@ def child(task: dict, limit_gib: float, threads: int) -> None:
 
 def measure(task: dict, args) -> dict:
     """One child process per measurement; never more than one at a time."""
-    cmd = [sys.executable, __file__, "--child", json.dumps(task), "--threads", str(args.threads),
-           "--limit-gib", str(args.limit_gib)]
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
-    lines = done.stdout.strip().splitlines()
-    if done.returncode != 0 or not lines:
-        why = f"signal {-done.returncode}" if done.returncode < 0 else f"exit {done.returncode}"
-        return {"error": f"failed ({why}): {done.stderr.strip().splitlines()[-1:] or ''}"}
-    return json.loads(lines[-1])
+    return in_child(__file__, "--child", json.dumps(task), "--threads", str(args.threads), "--limit-gib", str(args.limit_gib))
 
 
 # ----------------------------------------------------------------------------------------

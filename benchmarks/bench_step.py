@@ -16,14 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import torch
 
-from measure import machine, peak_mb, reset_peak
+from measure import in_child, machine, peak_mb, reset_peak
 
 from voxformer_edu import losses, pipeline
 from voxformer_edu.model import VoxFormer, VoxFormerConfig
@@ -88,9 +85,9 @@ def main() -> None:
     print("| preset | query grid | queries | parameters | step | forward (no grad) | peak memory |")
     print("|---|---|---|---|---|---|---|")
     for preset in args.presets:
-        cmd = [sys.executable, __file__, "--child", preset, "--threads", str(args.threads), "--repeats", str(args.repeats)]
-        done = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parent, check=True)
-        r = json.loads(done.stdout.strip().splitlines()[-1])
+        r = in_child(__file__, "--child", preset, "--threads", str(args.threads), "--repeats", str(args.repeats))
+        if "error" in r:
+            raise SystemExit(f"{preset}: {r['error']}")
         grid = " x ".join(map(str, getattr(VoxFormerConfig, preset)().query_grid))
         print(f"| {preset} | {grid} | {r['queries']:,} | {r['parameters']:,} | {r['step']:.2f} s | {r['forward']:.2f} s "
               f"| {r['peak']:.0f} MiB |")

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import gc
+import json
 import os
 import platform
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import torch
@@ -38,3 +41,15 @@ def reset_peak() -> float:
 def peak_mb() -> float:
     """Peak resident set since the last `reset_peak` (MB)."""
     return _status_mb("VmHWM")
+
+
+def in_child(script: str, *args: str) -> dict:
+    """Run `python SCRIPT --child ARGS...` in a fresh process, so that no memory is reused from an
+    earlier measurement, and return the JSON object its last line prints; {"error": ...} when it
+    fails (the exit status or signal, and its last line of stderr)."""
+    done = subprocess.run([sys.executable, script, *args], capture_output=True, text=True, cwd=Path(script).parent.parent)
+    lines = done.stdout.strip().splitlines()
+    if done.returncode != 0 or not lines:
+        why = f"signal {-done.returncode}" if done.returncode < 0 else f"exit {done.returncode}"
+        return {"error": f"failed ({why}): {done.stderr.strip().splitlines()[-1:] or ''}"}
+    return json.loads(lines[-1])

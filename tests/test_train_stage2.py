@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import checkpoint, cli, evaluation, kitti, losses, pipeline, train
+from voxformer_edu import cli, evaluation, kitti, losses, pipeline, train
 from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.model import OFFSETS_T, VoxFormer, VoxFormerConfig
 

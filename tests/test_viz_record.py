@@ -490,3 +490,23 @@ def test_show_builds_an_offline_viewer_widget(tmp_path, monkeypatch):
     assert widget._height == 300
     with pytest.raises(FileNotFoundError):
         record.show(tmp_path / "missing.rrd")
+
+
+def test_attention_samples_name_each_query_and_keep_samples_off_the_image():
+    image = np.zeros((40, 120, 3), np.uint8)
+    pixels = np.array([[[10.0, 10.0], [20.0, 12.0]], [[100.0, 30.0], [135.0, 55.0]]])  # (n, P, 2): one sample off-image
+    references = np.array([[15.0, 11.0], [110.0, 35.0]])
+    ax = viz.attention_samples(image, pixels, references, ["near", "far"], np.array([[255, 0, 0], [0, 0, 255]], np.uint8))
+    texts = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert texts == ["near", "far", "reference point P(p, t)"]
+    assert ax.get_xlim()[1] >= 135 + 10 and ax.get_ylim()[0] >= 55 + 10  # the off-image sample is in view (v down)
+    plt.close("all")
+
+
+def test_depth_colour_bar_is_as_tall_as_the_image():
+    image = np.zeros((37, 122, 3), np.uint8)
+    ax = viz.show_depth(image, np.full((37, 122), 5.0))
+    ax.figure.canvas.draw()
+    bar = [a for a in ax.figure.axes if a is not ax][0]
+    assert bar.get_position().height == pytest.approx(ax.get_position().height, rel=1e-3)
+    plt.close("all")

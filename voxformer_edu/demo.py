@@ -129,8 +129,9 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
                 rec.log_voxels(f"world/errors/{name}", grid, color=voxels.ERROR_COLORS[name])
 
             if i == 0:
+                references, _ = geometry.project_to_image(centres[picked], P2, Tr)  # (n, 2) pixels
                 write_figures(out_dir, image, stereo, m_in, m_out, prediction, target, item["target_1_2"], seq_dir,
-                              frame, picked_pixels)
+                              frame, (picked_pixels, centres[picked], references))
     results = {name: m.compute() for name, m in scores.items()}
     viz.class_iou_bars(results["prediction"][51.2]["iou_per_class"],
                        reference=np.array(metrics.PAPER_TABLE1["VoxFormer-S"][51.2]["iou_per_class"]) / 100,
@@ -246,13 +247,14 @@ def _print_results(results: dict, sequence: str) -> None:
 
 
 def write_figures(out_dir: Path, image, stereo, m_in, m_out, prediction, target, target_1_2, seq_dir: Path, frame: int,
-                  attention_pixels) -> None:
+                  attention) -> None:
     """image.png, depth.png (and depth_error.png when the true depth exists), bev.png,
-    bev_stage1.png, bev_prediction.png, attention.png."""
-    viz.show_image(image, title=f"cam2, frame {frame}")
+    bev_stage1.png, bev_prediction.png, attention.png (`attention`: the recorded queries'
+    sampling pixels (n, M, 1, P, 2), voxel centres (n, 3) and reference pixels (n, 2))."""
+    viz.show_image(image, ax=plt.subplots(figsize=(12, 4))[1], title=f"cam2, frame {frame}")
     plt.savefig(out_dir / "image.png", dpi=100, bbox_inches="tight")
     plt.close("all")
-    viz.show_depth(image, stereo, title="stereo depth (m)")
+    viz.show_depth(image, stereo, ax=plt.subplots(figsize=(12, 4))[1], title="stereo depth (m)")
     plt.savefig(out_dir / "depth.png", dpi=100, bbox_inches="tight")
     plt.close("all")
     true_path = seq_dir / kitti.DEPTH_TRUE / f"{kitti.frame_name(frame)}.npy"
@@ -277,10 +279,9 @@ def write_figures(out_dir: Path, image, stereo, m_in, m_out, prediction, target,
             viz.bev(grid, ax=ax, hide_ignored=hide, title=title, **options)
         fig.savefig(out_dir / name, dpi=100, bbox_inches="tight")
         plt.close("all")
-    ax = viz.show_image(image, title="cross-attention samples of a few queries (layer 1, Eq. 4)")
-    for q, uv in enumerate(attention_pixels):  # (n, M, 1, P, 2)
-        ax.scatter(uv[..., 0].ravel(), uv[..., 1].ravel(), s=6, color=QUERY_COLORS[q % len(QUERY_COLORS)] / 255)
-    ax.set_xlim(0, image.shape[1])
-    ax.set_ylim(image.shape[0], 0)
+    pixels, centres, references = attention  # (n, M, 1, P, 2), (n, 3), (n, 2)
+    labels = [f"query {q + 1}: voxel {c[0]:.1f} m ahead, {c[1]:+.1f} m left" for q, c in enumerate(centres)]
+    viz.attention_samples(image, pixels, references, labels, QUERY_COLORS[np.arange(len(pixels)) % len(QUERY_COLORS)],
+                          title="cross-attention samples of a few queries (layer 1, Eq. 4); x: the voxel centre projected")
     plt.savefig(out_dir / "attention.png", dpi=100, bbox_inches="tight")
     plt.close("all")

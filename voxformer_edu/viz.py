@@ -27,6 +27,7 @@ import math
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Patch
+from mpl_toolkits.axes_grid1 import make_axes_locatable
 
 from voxformer_edu.grid import VoxelGrid
 from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES
@@ -34,8 +35,8 @@ from voxformer_edu.voxels import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid
 
 __all__ = [
     "BACKGROUND_COLOR", "FAINT", "show_image", "show_depth", "occupancy_by_truth", "bev_image", "side_image",
-    "bev_share_image", "bev", "bev_share", "side_view", "voxels_3d", "legend", "class_legend", "class_iou_bars",
-    "error_vs_distance",
+    "bev_share_image", "bev", "bev_share", "side_view", "voxels_3d", "legend", "class_legend", "attention_samples",
+    "class_iou_bars", "error_vs_distance",
 ]
 
 BACKGROUND_COLOR = (255, 255, 255)  # RGB of columns with nothing occupied
@@ -113,7 +114,8 @@ def show_depth(image, depth, ax=None, max_depth: float = 60.0, alpha: float = 0.
     ax.imshow(image)
     shown = np.ma.masked_where(~np.isfinite(depth) | (depth <= 0), depth)
     overlay = ax.imshow(shown, cmap="turbo", vmin=0.0, vmax=max_depth, alpha=alpha, interpolation="nearest")
-    ax.figure.colorbar(overlay, ax=ax, label="depth (m)", fraction=0.046, pad=0.02)
+    bar_axes = make_axes_locatable(ax).append_axes("right", size="1.5%", pad=0.05)  # exactly the image's height
+    ax.figure.colorbar(overlay, cax=bar_axes, label="depth (m)")
     ax.set_axis_off()
     if title:
         ax.set_title(title)
@@ -527,6 +529,47 @@ def _semantic_iou(values, name: str) -> np.ndarray:
     if np.nanmax(values) > 1.0 or np.nanmin(values) < 0.0:
         raise ValueError(f"{name} must hold fractions in [0, 1] (percentages divided by 100)")
     return values[-(N_CLASSES - 1):]
+
+
+def attention_samples(image, pixels, references, labels, colors, ax=None, title: str | None = None):
+    """An image with the cross-attention sampling points of a few queries (Eq. 4), one colour
+    per query, each query's reference point (its voxel centre projected, P(p, t)) as a
+    cross, and a legend naming the queries. Samples that fall off the image are drawn too:
+    the view widens to hold them (the image reads zeros there).
+
+    Args:
+        image: uint8 array (H, W, 3), RGB.
+        pixels: float array (n, ..., 2) giving each query's sampling points as pixel (u, v).
+        references: float array (n, 2) giving each query's reference point, pixels.
+        labels: n strings, the legend's entries.
+        colors: uint8 array (n, 3), RGB per query.
+        ax: Axes to draw on; None makes a new figure sized to the image.
+        title: optional title.
+
+    Returns:
+        the Axes.
+    """
+    image = _check_image(image)
+    pixels, references = np.asarray(pixels, dtype=np.float64), np.asarray(references, dtype=np.float64)
+    if ax is None:
+        H, W = image.shape[:2]
+        _, ax = plt.subplots(figsize=(14, 14 * H / W + 1.2), layout="constrained")
+    ax.imshow(image)
+    for uv, ref, label, color in zip(pixels, references, labels, np.asarray(colors) / 255):
+        uv = uv.reshape(-1, 2)
+        ax.scatter(uv[:, 0], uv[:, 1], s=10, color=color, label=label)
+        ax.scatter([ref[0]], [ref[1]], s=120, marker="x", color=color, linewidths=2.5)
+    every = np.concatenate([pixels.reshape(-1, 2), references, [[0, 0], [image.shape[1], image.shape[0]]]])
+    (u0, v0), (u1, v1) = every.min(0) - 10, every.max(0) + 10
+    ax.set_xlim(u0, u1)
+    ax.set_ylim(v1, v0)
+    ax.scatter([], [], s=120, marker="x", color="black", label="reference point P(p, t)")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=9, frameon=False)
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    if title:
+        ax.set_title(title)
+    return ax
 
 
 def class_iou_bars(iou_per_class, ax=None, reference=None, label: str = "ours", reference_label: str = "paper",
