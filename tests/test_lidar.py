@@ -1,5 +1,6 @@
 """voxformer_edu.lidar: scans, point labels, the first release's shift, LiDAR depth, partial-truth scores."""
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,12 @@ from voxformer_edu import kitti, lidar, resources
 from voxformer_edu.grid import BENCHMARK_GRID, VoxelGrid
 from voxformer_edu.kitti import KittiFormatError
 
-SHARED_REAL = Path(__file__).resolve().parents[2] / "shared" / "real_kitti"  # frame 000005, beside the repository
+# frame 000005 is not bundled: the project's shared folder beside the working copy, or where
+# VOXFORMER_EDU_REAL_KITTI points (a SemanticKITTI root with sequences/00/ of the real frames)
+SHARED_REAL = next((p for p in (Path(os.environ.get("VOXFORMER_EDU_REAL_KITTI", "/nonexistent")),
+                                Path(__file__).resolve().parents[2] / "shared" / "real_kitti",
+                                Path("/work/shared/real_kitti")) if (p / "sequences").is_dir()),
+                   Path(__file__).resolve().parents[2] / "shared" / "real_kitti")
 SMALL = VoxelGrid((4, 4, 2), 1.0, (0.0, 0.0, 0.0))  # 4 x 4 x 2 voxels of 1 m from the origin
 
 

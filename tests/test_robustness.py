@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import checkpoint, cli, demo, distributed, kitti, metrics, pipeline, synth, train
+from voxformer_edu import checkpoint, cli, demo, distributed, files, kitti, metrics, pipeline, synth, train
 
 ROOT = Path(__file__).resolve().parent.parent
 STAGE1 = ROOT / "checkpoints" / "stage1_tiny" / "model.pt"
@@ -240,7 +240,7 @@ def test_synth_overwrite_replaces_the_whole_sequence(tmp_path):
 
 def test_synth_into_a_sequence_being_written_is_refused(tmp_path):
     sequences = tmp_path / "sequences"
-    with kitti.FolderLock(sequences, "dataset's sequences folder", name=".03.lock"):
+    with files.FolderLock(sequences, "dataset's sequences folder", name=".03.lock"):
         with pytest.raises(OSError, match=r"in use by process \d+"):
             synth.generate_sequence(tmp_path, 3, 1, seed=0, config=CFG, progress=False)
     assert not (sequences / "03").exists()
@@ -265,7 +265,7 @@ def test_train_overwrite_replaces_the_run(stage1_root, tmp_path, capsys):
 
 def test_second_training_into_one_folder_is_refused(stage1_root, tmp_path, capsys):
     out = tmp_path / "run"
-    with kitti.FolderLock(out, "training output folder"):  # a training running there
+    with files.FolderLock(out, "training output folder"):  # a training running there
         refused(capsys, *train_args(stage1_root, out, "--steps", "1"), names=[out, "in use by process"])
     assert not (out / "checkpoint.pt").exists()
 
@@ -273,7 +273,7 @@ def test_second_training_into_one_folder_is_refused(stage1_root, tmp_path, capsy
 def test_temporary_files_have_names_of_their_own(tmp_path):
     names = []
     for _ in range(2):
-        kitti.atomic_write(tmp_path / "checkpoint.pt", lambda tmp: (names.append(tmp.name), tmp.write_bytes(b"x")))
+        files.atomic_write(tmp_path / "checkpoint.pt", lambda tmp: (names.append(tmp.name), tmp.write_bytes(b"x")))
     assert names[0] != names[1] and str(os.getpid()) in names[0]
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
 

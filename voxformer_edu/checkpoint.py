@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from voxformer_edu import kitti
+from voxformer_edu import files, kitti
 from voxformer_edu.distributed import warm_up_mkl
 from voxformer_edu.model import OFFSETS_S, OFFSETS_T, VoxFormer, VoxFormerConfig
 from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet
@@ -157,7 +157,7 @@ def config_from_dict(cls, values: dict, source: str = "config"):
 
 def save_checkpoint(path, model: nn.Module, **state) -> None:
     """Write `model` (with its kind and config) and any training `state` to `path`,
-    atomically (`kitti.atomic_write`: never a half-written file).
+    atomically (`files.atomic_write`: never a half-written file).
 
     Args:
         path: the file to write (its folder is created).
@@ -169,7 +169,7 @@ def save_checkpoint(path, model: nn.Module, **state) -> None:
         config = replace(config, backbone=replace(config.backbone, pretrained=None))  # the weights are in the file
     payload = {"format": FORMAT, "kind": kind_of(config), "model_config": config_to_dict(config),
                "model": model.state_dict(), **state}
-    kitti.atomic_write(path, lambda tmp: torch.save(payload, tmp))
+    files.atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
 def load_checkpoint(path) -> dict:

@@ -12,6 +12,8 @@ from pathlib import Path
 from voxformer_edu.checkpoint import MODELS
 from voxformer_edu.train import CLASS_WEIGHTS, ConfigError, TrainConfig
 
+__all__ = ["build_parser", "main"]
+
 # TrainConfig fields whose option is not --field-with-dashes
 _OPTIONS = {"proposals_dir": "--proposals", "train_sequences": "--train-sequences", "val_sequences": "--val-sequences"}
 
@@ -82,10 +84,10 @@ def _train(args) -> int:
 
 
 def _predict(args) -> int:
-    from voxformer_edu import checkpoint, kitti, pipeline
+    from voxformer_edu import checkpoint, files, pipeline
 
     kind = checkpoint.load_checkpoint(args.checkpoint)["kind"]
-    kitti.check_writable(args.out, "predictions")  # before any compute
+    files.check_writable(args.out, "predictions")  # before any compute
     if kind == "occupancy":
         if args.stage1_checkpoint or args.proposals:
             raise ValueError(f"{args.checkpoint}: an occupancy network writes the proposals itself; "

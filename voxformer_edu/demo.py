@@ -25,7 +25,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from voxformer_edu import depth, geometry, kitti, lidar, metrics, pipeline, record, resources, viz, voxels  # noqa: E402
+from voxformer_edu import (  # noqa: E402
+    depth, files, geometry, kitti, lidar, metrics, pipeline, record, resources, viz, voxels,
+)
 from voxformer_edu.data import SemanticKittiSSC  # noqa: E402
 from voxformer_edu.geometry import Camera  # noqa: E402
 
@@ -72,7 +74,7 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
     occupancy_net = pipeline.load_model(stage1_checkpoint or resources.checkpoint_path(STAGE1), kind="occupancy")
     voxformer = pipeline.load_model(stage2_checkpoint or resources.checkpoint_path(STAGE2), kind="voxformer-s")
     sample_root, out_dir = Path(sample_root or resources.sample_root()), Path(out_dir)
-    kitti.check_writable(out_dir, "demo's output")  # before any compute
+    files.check_writable(out_dir, "demo's output")  # before any compute
     dataset = SemanticKittiSSC(sample_root, [sequence], depth_dir=None, images=False)  # images read below, whole
     seq_dir = kitti.sequence_dir(sample_root, sequence)
     if len(dataset) == 0:

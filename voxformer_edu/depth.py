@@ -19,6 +19,11 @@ import numpy as np
 
 from voxformer_edu.geometry import split_projection
 
+__all__ = [
+    "StereoConfig", "stereo_focal_baseline", "stereo_disparity", "disparity_to_depth", "stereo_depth",
+    "depth_errors", "error_by_distance",
+]
+
 
 @dataclass
 class StereoConfig:

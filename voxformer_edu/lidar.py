@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from voxformer_edu import geometry, kitti
+from voxformer_edu import files, geometry, kitti
 from voxformer_edu.grid import BENCHMARK_GRID, VoxelGrid
 from voxformer_edu.kitti import IGNORE, N_CLASSES, KittiFormatError
 
@@ -87,7 +87,7 @@ def write_scan(path: str | os.PathLike, points: np.ndarray) -> None:
     if points.ndim != 2 or points.shape[1] != 4:
         raise ValueError(f"write_scan({path}): points must be (N, 4) x, y, z, reflectance, got {points.shape}")
     payload = points.astype("<f4").tobytes()
-    kitti.atomic_write(path, lambda tmp: tmp.write_bytes(payload))
+    files.atomic_write(path, lambda tmp: tmp.write_bytes(payload))
 
 
 def read_point_labels(path: str | os.PathLike, n_points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -140,7 +140,7 @@ def write_point_labels(path: str | os.PathLike, raw_ids: np.ndarray, instance_id
         if ids.size and (ids.min() < 0 or ids.max() > 0xFFFF):
             raise ValueError(f"write_point_labels({path}): {name} must lie in 0..65535")
     payload = ((instance_ids.astype(np.uint32) << 16) | raw_ids.astype(np.uint32)).astype("<u4").tobytes()
-    kitti.atomic_write(path, lambda tmp: tmp.write_bytes(payload))
+    files.atomic_write(path, lambda tmp: tmp.write_bytes(payload))
 
 
 # ----------------------------------------------------------------------------------------

@@ -74,7 +74,7 @@ import torch
 import torch.distributed as tdist
 from tqdm import tqdm
 
-from voxformer_edu import distributed, kitti, losses
+from voxformer_edu import distributed, files, kitti, losses
 from voxformer_edu.checkpoint import (MODELS, _first_line, build_model, load_checkpoint, model_config, portable_path,
                                      resolve_recorded_path, save_checkpoint)
 from voxformer_edu.data import SemanticKittiSSC
@@ -337,7 +337,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: int | None = None, pr
     own replica's state, identical on every rank.
 
     Before any compute the output folder is checked: it must be writable, it is locked
-    for this run (`kitti.FolderLock`: a second training into it stops at once), and it
+    for this run (`files.FolderLock`: a second training into it stops at once), and it
     may hold another run only with `resume` (continue it) or `overwrite` (replace it).
 
     Args:
@@ -369,7 +369,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: int | None = None, pr
         raise ValueError("resume continues the run in the output folder, overwrite replaces it: not both")
     cfg = canonical_config(cfg)
     world = distributed.setup_world(device)
-    lock = kitti.FolderLock(cfg.out, "training output folder") if world.main else None
+    lock = files.FolderLock(cfg.out, "training output folder") if world.main else None
     try:
         if lock is not None:
             lock.acquire()  # writable, and no other training writes there

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from voxformer_edu import kitti
+from voxformer_edu import files, kitti
 from voxformer_edu.depth import stereo_depth
 from voxformer_edu.synth.config import FRAME_DT, SynthConfig
 from voxformer_edu.synth.labels import ground_truth
@@ -26,7 +26,7 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
     """Render one sequence into OUT/sequences/XX in SemanticKITTI's layout.
 
     The sequence is rendered into a hidden folder beside XX (locked against a second
-    writer of the same sequence, `kitti.FolderLock`) and renamed into place when it is
+    writer of the same sequence, `files.FolderLock`) and renamed into place when it is
     complete: OUT/sequences/XX is never half written, and never a mix of two runs. An
     existing XX is refused unless `overwrite`, which replaces it as a whole.
 
@@ -53,7 +53,7 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
     """
     _check_sequence_ids([sequence_id])
     final = kitti.sequence_dir(out_root, int(sequence_id))
-    with kitti.FolderLock(final.parent, "dataset's sequences folder", name=f".{final.name}.lock"):
+    with files.FolderLock(final.parent, "dataset's sequences folder", name=f".{final.name}.lock"):
         _refuse_existing(final, overwrite)
         partial = final.with_name(f".{final.name}.partial-{os.getpid()}-{secrets.token_hex(4)}")
         try:
@@ -129,6 +129,6 @@ def generate(out_root, n_sequences: int, n_frames: int, seed: int, first_sequenc
     _check_sequence_ids(ids)
     for i in ids:
         _refuse_existing(kitti.sequence_dir(out_root, i), overwrite)
-    kitti.check_writable(Path(out_root) / "sequences", "dataset")
+    files.check_writable(Path(out_root) / "sequences", "dataset")
     return [generate_sequence(out_root, i, n_frames, seed, config, progress, stereo, labelled_only, overwrite)
             for i in ids]
