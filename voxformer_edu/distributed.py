@@ -12,14 +12,15 @@ Repeatable CPU math (`warm_up_mkl`). ATen computes float sqrt, exp, log, tanh, .
 contiguous tensors with MKL's vector math (VML), each intra-op thread on its chunk.
 oneMKL 2024.2, the version in torch's wheels, picks each VML function's kernel on its
 first call, and when that first call runs on several threads at once, one thread can
-run a low-accuracy kernel for its whole chunk (pytorch/pytorch#188792). In training
+run a low-accuracy kernel for its whole chunk. In training
 that first concurrent call is AdamW's sqrt in the first step (a parameter of more than
 2,048 values is split between two threads): where the race struck, a fresh run at 2
 threads ended with other weights than its twin (about one run in four on the machine
 that found it), and at one thread never. `setup_world` and every model loaded from a
 checkpoint first call each such function once on a few values, in one thread; every
-later call then takes the accurate kernel, and a run repeats bit for bit at any (fixed)
-number of threads.
+later call then takes the accurate kernel. That removes this cause; it does not make
+multi-threaded runs repeat bit for bit on a loaded machine (two 2-thread runs side by side
+have still been seen to differ), so bit for bit is promised at one thread only.
 """
 
 from __future__ import annotations

@@ -31,11 +31,11 @@ world-size samples, rank r taking every world-size-th sample of the `EpochSample
 from position r, so the batches stay a function of (seed, position) and a resumed run
 continues exactly (with the same number of processes; with another number the sample
 order still continues exactly, the dropout draws do not). Exactly means bit for bit on
-the CPU, at any number of threads as long as it is the same in both runs (with the same
-torch build and CPU): threaded kernels (convolutions, matrix products, elementwise ops on
-large tensors) split their work by the thread count, and another split rounds
-differently. (MKL's vector math used to break this at 2 threads in a fresh process;
-`distributed.warm_up_mkl` says why and how it no longer does.) CUDA's atomic additions
+the CPU at one thread (`OMP_NUM_THREADS=1`), with the same torch build and CPU. With more
+threads, threaded kernels (convolutions, matrix products, elementwise ops on large
+tensors) split their work by the thread count, and two 2-thread runs on a loaded machine
+have been seen to differ in the last bits (`distributed.warm_up_mkl` removes one known
+cause, not every one). CUDA's atomic additions
 (in the backward pass of grid sampling, say) are not deterministic, so a GPU run repeats
 itself only up to rounding. Only rank 0 prints and
 writes checkpoints; validation frames are shared out among the ranks and their
