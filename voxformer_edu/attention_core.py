@@ -452,26 +452,9 @@ def deformable_attention_core_reference(
     """Eq. 3 on 2D feature maps, the plain formulation: `F.grid_sample` per level, then
     the weighted sum of the stacked (samples × channels) tensor, differentiated by autograd.
 
-    The reference that `deformable_attention_core` is tested against; same arguments,
-    result and checks. Memory grows with N·Lq·M·L·P·D.
-
-    Args:
-        value: Tensor of shape (N, S, M, D) giving the projected values (W_s F of Eq. 3)
-            of M heads with D channels each. The L feature maps are each flattened
-            row-major (index = row·W_l + col) and concatenated, S = Σ_l H_l·W_l.
-        spatial_shapes: integer Tensor of shape (L, 2) giving (H_l, W_l) of every level,
-            in the order the levels are concatenated in `value`.
-        sampling_locations: Tensor of shape (N, Lq, M, L, P, 2) giving the points
-            p + δp_s as normalised (x, y): x along the width, y along the height, 0 and 1
-            the outer edges of the map, pixel (col, row) centred at
-            ((col + 0.5) / W_l, (row + 0.5) / H_l). Any value is allowed; the map is zero
-            outside [0, 1].
-        attention_weights: Tensor of shape (N, Lq, M, L, P) giving A_s, used as given
-            (callers normalise them with a softmax).
-
-    Returns:
-        Tensor of shape (N, Lq, M·D): Σ_{l, p} A · F_l(location) per head, bilinear with
-        zero padding, heads concatenated. Differentiable in all three tensor inputs.
+    The reference that `deformable_attention_core` is tested against: the same arguments, result
+    and input checks; differentiable to any order (the fast op once). Memory grows with
+    N·Lq·M·L·P·D.
     """
     _check_core(value, spatial_shapes, sampling_locations, attention_weights, dims=2)
     N, S, M, D = value.shape
@@ -493,25 +476,9 @@ def deformable_attention_core_3d_reference(
     """Eq. 3 on voxel volumes, the plain formulation: `F.grid_sample` (trilinear) per
     level, then the weighted sum of the stacked (samples × channels) tensor.
 
-    The reference that `deformable_attention_core_3d` is tested against; same arguments,
-    result and checks. Memory grows with N·Lq·M·L·P·D.
-
-    Args:
-        value: Tensor of shape (N, S, M, D) giving the projected values of M heads with D
-            channels each. The L volumes are each flattened x-major
-            (index = x·Y_l·Z_l + y·Z_l + z, z fastest) and concatenated,
-            S = Σ_l X_l·Y_l·Z_l.
-        spatial_shapes: integer Tensor of shape (L, 3) giving (X_l, Y_l, Z_l) of every
-            level, in the order the levels are concatenated in `value`.
-        sampling_locations: Tensor of shape (N, Lq, M, L, P, 3) giving the points as
-            normalised (x, y, z): 0 and 1 the outer faces of the volume, voxel (i, j, k)
-            centred at ((i + 0.5) / X_l, (j + 0.5) / Y_l, (k + 0.5) / Z_l). The volume is
-            zero outside [0, 1]^3.
-        attention_weights: Tensor of shape (N, Lq, M, L, P) giving A_s, used as given.
-
-    Returns:
-        Tensor of shape (N, Lq, M·D): Σ_{l, p} A · F_l(location) per head, trilinear with
-        zero padding, heads concatenated. Differentiable in all three tensor inputs.
+    The reference that `deformable_attention_core_3d` is tested against: the same arguments, result
+    and input checks; differentiable to any order (the fast op once). Memory grows with
+    N·Lq·M·L·P·D.
     """
     _check_core(value, spatial_shapes, sampling_locations, attention_weights, dims=3)
     N, S, M, D = value.shape

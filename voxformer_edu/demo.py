@@ -79,8 +79,6 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
     seq_dir = kitti.sequence_dir(sample_root, sequence)
     if len(dataset) == 0:
         raise kitti.KittiFormatError(f"{seq_dir}: no labelled frames")
-    P3 = dataset.calib[seq_dir.name]["P3"]
-    H, W = kitti.IMAGE_CROP
     scores = {"m_in": metrics.RangeMetrics(), "m_out": metrics.RangeMetrics(), "prediction": metrics.RangeMetrics()}
     rrd = out_dir / "demo.rrd"
     layout = record.blueprint(
@@ -93,22 +91,10 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
             item = dataset[i]
             frame, target = item["frame"], item["target"]
             P2, Tr = item["P2"], item["Tr"]
-            # 1. stereo depth (cam2 | cam3, full images, then the paper's crop)
+            # 1. stereo depth -> 2. Eq. 1 -> 3. M_in -> 4. M_out -> 5. proposals -> 6. stage 2
             left, right = _stereo_pair(sample_root, sequence, frame)
-            image = np.ascontiguousarray(left[:H, :W])
-            stereo = depth.stereo_depth(left, right, P2, P3)[:H, :W]
-            # 2. Eq. 1: the pseudo point cloud in the LiDAR frame -> 3. M_in
-            points = geometry.depth_to_lidar(stereo, P2, Tr)
-            m_in = geometry.voxelize(points)
-            # 4. depth correction: M_out = Θ_occ(M_in) on the 1:2 grid
-            m_out = pipeline.occupancy_of(occupancy_net, m_in)  # (128, 128, 16)
-            # 5. proposals on VoxFormer's query grid (Eq. 2) -> 6. stage 2: cross-attention,
-            # mask tokens, self-attention, a class per voxel
-            camera = Camera.from_calib(dataset.calib[seq_dir.name], (H, W))
-            prediction, samples = voxformer.predict_with_attention(torch.from_numpy(image)[None, None], camera,
-                                                                   m_out[None])
-            prediction = prediction[0].numpy().astype(np.uint8)  # (256, 256, 32)
-            m_out = m_out.numpy()
+            image, stereo, points, m_in, m_out, prediction, samples = _stages(
+                left, right, dataset.calib[seq_dir.name], occupancy_net, voxformer)
             scores["m_in"].add_batch(m_in.astype(np.uint8), target)  # class 1 = "occupied": completion only
             scores["m_out"].add_batch(m_out.astype(np.uint8), item["target_1_2"])
             scores["prediction"].add_batch(prediction, target)
@@ -156,6 +142,28 @@ def rerun_command(path) -> str:
     return f"rerun {shlex.quote(str(path))}"
 
 
+def _stages(left, right, calib: dict, occupancy_net, voxformer):
+    """The pipeline on one stereo pair: stereo depth (full images, then the paper's crop) →
+    Eq. 1's pseudo points in the LiDAR frame → M_in → M_out = Θ_occ(M_in) on the 1:2 grid →
+    proposals on VoxFormer's query grid (Eq. 2) → stage 2 (cross-attention, mask tokens,
+    self-attention, a class per voxel).
+
+    Returns:
+        image uint8 (370, 1220, 3), stereo depth float32 (370, 1220) in metres, points (N, 3),
+        M_in bool (256, 256, 32), M_out bool (128, 128, 16), prediction uint8 (256, 256, 32)
+        train ids, and `VoxFormer.predict_with_attention`'s samples.
+    """
+    H, W = kitti.IMAGE_CROP
+    image = np.ascontiguousarray(left[:H, :W])
+    stereo = depth.stereo_depth(left, right, calib["P2"], calib["P3"])[:H, :W]
+    points = geometry.depth_to_lidar(stereo, calib["P2"], calib["Tr"])
+    m_in = geometry.voxelize(points)
+    m_out = pipeline.occupancy_of(occupancy_net, m_in)  # (128, 128, 16)
+    camera = Camera.from_calib(calib, (H, W))
+    prediction, samples = voxformer.predict_with_attention(torch.from_numpy(image)[None, None], camera, m_out[None])
+    return image, stereo, points, m_in, m_out.numpy(), prediction[0].numpy().astype(np.uint8), samples
+
+
 def _stereo_pair(root: Path, sequence: str, frame: int) -> tuple[np.ndarray, np.ndarray]:
     """The full images of cameras 2 and 3 of a frame, checked: each holds the paper's crop,
     and the two have one size (the stereo matcher needs a rectified pair)."""
@@ -188,14 +196,10 @@ def run_real(out_dir, occupancy_net, voxformer, lmscnet=None, root=None) -> dict
     """
     frame = lidar.read_frame(root or resources.real_root(), "00", 0)
     calib, H, W = frame.calib, *kitti.IMAGE_CROP
-    # 1. stereo depth of the real pair -> 2. M_in -> 3. M_out -> 4. VoxFormer-S
-    stereo = depth.stereo_depth(frame.left, frame.right, calib["P2"], calib["P3"])[:H, :W]
-    image = np.ascontiguousarray(frame.left[:H, :W])
-    m_in = pipeline.m_in(stereo, calib)
-    m_out = pipeline.occupancy_of(occupancy_net, m_in)  # (128, 128, 16)
-    camera = Camera.from_calib(calib, (H, W))
-    prediction, samples = voxformer.predict_with_attention(torch.from_numpy(image)[None, None], camera, m_out[None])
-    predictions = {"M_in": m_in, "M_out": m_out.numpy(), "VoxFormer-S": prediction[0].numpy().astype(np.uint8)}
+    # 1. stereo depth of the real pair -> ... -> 6. VoxFormer-S, as on the sample
+    image, stereo, points, m_in, m_out, prediction, samples = _stages(frame.left, frame.right, calib, occupancy_net,
+                                                                      voxformer)
+    predictions = {"M_in": m_in, "M_out": m_out, "VoxFormer-S": prediction}
     if lmscnet is not None:
         predictions["LMSCNet*"] = pipeline.predict_frame(lmscnet, [], calib, stereo)
     # 5. scores against the scan's partial truth, in camera 2's view
@@ -211,8 +215,7 @@ def run_real(out_dir, occupancy_net, voxformer, lmscnet=None, root=None) -> dict
     with record.Recorder(rrd, blueprint=layout) as rec:
         rec.set_frame(frame.frame)
         rec.log_camera("world/camera", image, calib["P2"], calib["Tr"], depth=stereo)
-        rec.log_points("world/pseudo_points", geometry.depth_to_lidar(stereo, calib["P2"], calib["Tr"]),
-                       colors=image[stereo > 0], radii=0.03)
+        rec.log_points("world/pseudo_points", points, colors=image[stereo > 0], radii=0.03)
         rec.log_points("world/lidar", frame.points[:, :3], class_ids=kitti.raw_to_train(frame.raw_ids, "point labels"),
                        radii=0.03)
         rec.log_voxels("world/m_in", m_in)

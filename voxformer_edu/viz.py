@@ -497,23 +497,26 @@ def class_legend(ax, classes, labels=None, faint: bool = False, rows: int = 12):
     if not handles:
         raise ValueError("class_legend needs at least one class to list")
     ncol = max(1, math.ceil(len(handles) / max(rows, 1)))
-    return ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize="small", frameon=False,
+    right = 1.15 if ax.name == "3d" else 1.02  # a 3D view's z-axis labels stand outside its box
+    return ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(right, 1.0), fontsize="small", frameon=False,
                      ncol=ncol, handlelength=1.2, columnspacing=0.8, borderaxespad=0.0)
 
 
-def legend(ax, classes=None):
-    """Add a legend of class colours to `ax`, outside its right edge.
+def legend(ax, classes=None, columns: int = 5):
+    """A legend-only panel: the class colours filling `ax`, whose axes are switched off
+    (beside a view, `class_legend` puts them right of it instead).
 
     Args:
-        ax: Axes to put the legend on.
+        ax: Axes to fill.
         classes: train ids to list (1..19 by default); 255 adds an "ignored" entry.
+        columns: entries per row.
 
     Returns:
         the Axes.
     """
     classes = range(1, N_CLASSES) if classes is None else [int(c) for c in classes]
-    ax.legend(handles=_legend_handles(classes), loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize="small",
-              frameon=False)
+    ax.set_axis_off()
+    ax.legend(handles=_legend_handles(classes), loc="center", ncol=columns, fontsize="small", frameon=False)
     return ax
 
 
