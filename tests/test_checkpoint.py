@@ -68,6 +68,31 @@ def test_save_and_load_rebuild_the_same_model(kind, tmp_path):
     assert not list(tmp_path.glob("*.tmp"))  # the temporary file was renamed
 
 
+def test_a_compact_file_keeps_the_query_table_in_float16(tmp_path):
+    torch.manual_seed(0)
+    model = checkpoint.build_model("voxformer-s", VoxFormerConfig.tiny()).eval()
+    checkpoint.save_checkpoint(tmp_path / "full.pt", model)
+    checkpoint.save_checkpoint(tmp_path / "compact.pt", model, compact=True)
+    state = torch.load(tmp_path / "compact.pt", weights_only=True)
+    assert state["float16"] == ["queries.table"] and state["model"]["queries.table"].dtype == torch.float16
+    table = model.queries.table.detach()
+    saved = (tmp_path / "full.pt").stat().st_size - (tmp_path / "compact.pt").stat().st_size
+    assert saved >= 2 * table.numel() - 4096  # two bytes fewer per number of the table
+    loaded = checkpoint.load_model(tmp_path / "compact.pt")
+    assert loaded.queries.table.dtype == torch.float32
+    assert torch.equal(loaded.queries.table, table.half().float())
+    assert (loaded.queries.table - table).abs().max() <= table.abs().max() * 2.0 ** -11  # float16's rounding
+    for name, tensor in model.state_dict().items():  # everything else exactly
+        if name != "queries.table":
+            assert torch.equal(loaded.state_dict()[name], tensor), name
+    with torch.no_grad():
+        model.queries.table[0, 0] = 1e5  # beyond float16 (65504): an error, never an inf in the file
+    with pytest.raises(ValueError, match=r"bad.pt: queries.table holds values beyond float16's range"):
+        checkpoint.save_checkpoint(tmp_path / "bad.pt", model, compact=True)
+    occupancy = checkpoint.build_model("occupancy", OccupancyConfig.tiny())
+    checkpoint.save_checkpoint(tmp_path / "occ.pt", occupancy, compact=True)  # nothing to halve: all float32
+    assert torch.load(tmp_path / "occ.pt", weights_only=True)["float16"] == []
+
 def _old_format(model, stage, semantic=False, temporal=False) -> dict:
     """A checkpoint of the first format: the trainer's settings and a preset name."""
     config = {"stage": stage, "semantic": semantic, "temporal": temporal, "preset": "tiny", "dataset": "data",

@@ -41,11 +41,15 @@ from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet
 
 __all__ = [
     "Model", "MODELS", "FORMAT", "model_config", "build_model", "kind_of", "config_to_dict", "config_from_dict",
-    "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "load_model", "portable_path",
+    "FLOAT16_WEIGHTS", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "load_model", "portable_path",
     "resolve_recorded_path",
 ]
 
 FORMAT = 2  # the checkpoint layout written here; 1 was the trainer's settings without the model's config
+# What a compact file (the trainer's model.pt) stores in float16: VoxFormer's query table Q, one
+# row of d per query voxel, 8.4 M of the small preset's 8.6 M numbers (`queries.VoxelQueries`).
+# Loading casts it back to float32 (`load_state_dict` copies into the float32 parameter).
+FLOAT16_WEIGHTS = ("queries.table",)
 
 
 @dataclass(frozen=True)
@@ -155,20 +159,35 @@ def config_from_dict(cls, values: dict, source: str = "config"):
 # Files
 
 
-def save_checkpoint(path, model: nn.Module, **state) -> None:
+def save_checkpoint(path, model: nn.Module, compact: bool = False, **state) -> None:
     """Write `model` (with its kind and config) and any training `state` to `path`,
     atomically (`files.atomic_write`: never a half-written file).
 
     Args:
         path: the file to write (its folder is created).
         model: an `OccupancyNet` or `VoxFormer` (not wrapped in DistributedDataParallel).
+        compact: store the weights named in `FLOAT16_WEIGHTS` in float16 (listed under
+            "float16" in the file): half the size of a small-preset VoxFormer, for files
+            that are read, not resumed (the trainer's model.pt; its checkpoint.pt stays
+            float32 so that a resumed run continues exactly).
         state: further plain values and tensors to store ("step", "optimizer", ...).
+
+    Raises:
+        ValueError: `compact` and a weight in `FLOAT16_WEIGHTS` beyond float16's range.
     """
     config = model.config
     if getattr(config, "backbone", None) is not None and config.backbone.pretrained is not None:
         config = replace(config, backbone=replace(config.backbone, pretrained=None))  # the weights are in the file
+    weights = model.state_dict()
+    if compact:
+        halved = [name for name in FLOAT16_WEIGHTS if name in weights]
+        for name in halved:
+            if weights[name].abs().max() > torch.finfo(torch.float16).max:
+                raise ValueError(f"{path}: {name} holds values beyond float16's range; save it without compact")
+            weights[name] = weights[name].half()
+        state = {**state, "float16": halved}
     payload = {"format": FORMAT, "kind": kind_of(config), "model_config": config_to_dict(config),
-               "model": model.state_dict(), **state}
+               "model": weights, **state}
     files.atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 

@@ -531,6 +531,6 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
                 distributed.barrier(world)  # no rank goes on before the file is there
     final = payload if payload is not None and payload["step"] == step else training_state()
     if step == cfg.steps and world.main:  # the finished model, without optimiser state
-        save_checkpoint(out / "model.pt", net, **{k: final[k] for k in ("train_config", "step", "history")})
+        save_checkpoint(out / "model.pt", net, compact=True, **{k: final[k] for k in ("train_config", "step", "history")})
     distributed.barrier(world)
     return {"model": net.state_dict(), **final}
