@@ -111,6 +111,8 @@ def test_presets():
         ({"query_grid": (64, 32, 8)}, "query_grid: .*not proportioned"),
         ({"output_shape": (100, 256, 32)}, "divide"),
         ({"frame_offsets": (-3, 0)}, "start with 0"),
+        ({"proposals": "sparse"}, "proposals must be one of"),
+        ({"n_self": -1}, "n_self must be an int >= 0"),
     ],
 )
 def test_inconsistent_config_is_refused(overrides, message):
@@ -237,6 +239,39 @@ def test_dense_proposals(tiny_s):
     assert dense.count.item() == 64 * 64 * 8
     logits = tiny_s(images, cam(P2, Tr, l2f), dense)
     assert logits.shape == (1, 20, 128, 128, 16) and torch.isfinite(logits).all()
+
+
+def test_configured_dense_and_random_proposals(tiny_s):
+    m_out = random_m_out(2, [0.01, 0.03])  # 128 x 128 x 16, pooled to 64 x 64 x 8
+    occupied = geometry.downsample_occupancy(m_out, (2, 2, 2)).reshape(2, -1).sum(1)  # (2,) Eq. 2's counts
+    dense = VoxFormer(VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "proposals": "dense"})).eval()
+    assert dense.propose(m_out).count.tolist() == [64 * 64 * 8] * 2
+    random = VoxFormer(VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "proposals": "random"})).eval()
+    drawn = random.propose(m_out)
+    assert drawn.count.tolist() == occupied.tolist()  # as many as M_out proposes, sample by sample
+    assert torch.equal(drawn.index, random.propose(m_out).index)  # evaluation draws the same voxels every time
+    eq2 = tiny_s.propose(m_out)
+    overlap = np.intersect1d(drawn.index[0, : drawn.count[0]], eq2.index[0, : eq2.count[0]]).size
+    assert overlap < 0.5 * int(occupied[0])  # not M_out's voxels: a uniform draw meets ~10 % of them
+    random.train()
+    torch.manual_seed(3)
+    a = random.propose(m_out).index
+    assert not torch.equal(a, random.propose(m_out).index)  # training draws anew from torch's stream
+    torch.manual_seed(3)
+    assert torch.equal(a, random.propose(m_out).index)
+
+
+def test_without_cross_attention_the_images_are_never_read():
+    torch.manual_seed(0)
+    model = VoxFormer(VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "n_cross": 0})).eval()
+    images, P2, Tr, l2f = inputs(model.config, B=1)
+    m_out = random_m_out(1, [0.02])
+    out = model(images, cam(P2, Tr, l2f), m_out)
+    torch.testing.assert_close(model(torch.zeros_like(images), cam(P2, Tr, l2f), m_out), out, atol=0, rtol=0)
+    with pytest.raises(ValueError, match="no cross-attention layer"):
+        model.predict_with_attention(images, cam(P2, Tr, l2f), m_out)
+    no_self = VoxFormer(VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "n_self": 0})).eval()
+    assert len(no_self.self_layers) == 0 and no_self(images, cam(P2, Tr, l2f), m_out).shape == (1, 20, 128, 128, 16)
 
 
 def test_eval_mode_is_deterministic(tiny_s):

@@ -11,6 +11,7 @@ from voxformer_edu.queries import (
     gather,
     index_to_voxel,
     propose,
+    random_like,
     scatter,
 )
 
@@ -116,6 +117,21 @@ def test_random_is_seeded_and_differs_per_sample():
     assert torch.equal(a.index, b.index) and not torch.equal(a.index, c.index)
     assert a.count.tolist() == [26214, 26214]
     assert not torch.equal(a.index[0], a.index[1])
+
+
+def test_random_like_draws_as_many_as_m_out_occupies():
+    m = torch.zeros(3, *QUERY_GRID.shape, dtype=torch.bool)
+    m[0, :10, 0, 0] = True  # 10 voxels
+    m[2, 5, 5, :] = True  # 16 voxels; sample 1 none
+    a = random_like(m, torch.Generator().manual_seed(1))
+    assert a.count.tolist() == [10, 0, 16] and a.index.shape == (3, 16) and a.mask.sum(1).tolist() == [10, 0, 16]
+    for row, n in zip(a.index, (10, 0, 16)):
+        real = row[:n].tolist()
+        assert real == sorted(set(real))  # ascending, without replacement
+    assert torch.equal(a.index, random_like(m, torch.Generator().manual_seed(1)).index)
+    assert not torch.equal(a.index, random_like(m, torch.Generator().manual_seed(2)).index)
+    with pytest.raises(ValueError, match=r"random_like: m_out must have shape \(B, h, w, z\)"):
+        random_like(m[0])
 
 
 def test_bad_inputs():

@@ -96,11 +96,13 @@ def test_stage2_checkpoint_rebuilds_the_model(full_run):
     assert state["kind"] == "voxformer-s" and state["model_config"] == asdict(VoxFormerConfig.tiny())
     model = pipeline.load_model(Path(cfg.out) / "model.pt")
     assert isinstance(model, VoxFormer) and model.config == VoxFormerConfig.tiny() and not model.training
+    assert state["float16"] == ["queries.table"]  # model.pt is compact; checkpoint.pt keeps float32 for resuming
     for name, tensor in model.state_dict().items():
-        assert torch.equal(tensor, full["model"][name]), name
-    # the validation in the history is the model's own score on the sample
+        trained = full["model"][name].half().float() if name == "queries.table" else full["model"][name]
+        assert torch.equal(tensor, trained), name
+    # the validation in the history is the trained (float32) model's own score on the sample
     frames = pipeline.Stage2Frames(SAMPLE, ["00"], proposals_dir=cfg.proposals_dir, progress=False)
-    direct = evaluation.evaluate_ssc(model, frames)
+    direct = evaluation.evaluate_ssc(pipeline.load_model(Path(cfg.out) / "checkpoint.pt"), frames)
     val = [h["val"] for h in state["history"] if "val" in h][0]
     assert val["51.2"]["miou"] == pytest.approx(direct[51.2]["miou"]) and val["12.8"]["iou"] == pytest.approx(direct[12.8]["iou"])
 
@@ -133,6 +135,26 @@ def test_temporal_from_stage1_on_the_fly(proposals, tmp_path):
     assert model.config.frame_offsets == OFFSETS_T
 
 
+def test_an_ablation_trains_on_raw_depth_proposals_and_scores_with_them(tmp_path):
+    root = tmp_path / "m_in"
+    written = pipeline.predict_proposals(None, SAMPLE, ["00"], root, progress=False)  # no stage 1: M_in itself
+    assert [p.name for p in written] == ["000000.bin", "000005.bin"]
+    item = SemanticKittiSSC(SAMPLE, ["00"], images=False, targets=False)[1]
+    m_in = pipeline.m_in_of(item)  # (256, 256, 32)
+    pooled = m_in.reshape(128, 2, 128, 2, 16, 2).any(axis=(1, 3, 5))  # a 0.4 m voxel is occupied if any of its 8 is
+    assert np.array_equal(pipeline.read_proposals(written[1]), pooled) and pooled.sum() > 0
+    cfg = config(tmp_path / "run", root, steps=1, val_sequences=(), model_options={"n_self": 0})
+    train.train(cfg, progress=False, device="cpu")
+    model = pipeline.load_model(tmp_path / "run" / "model.pt")
+    assert model.config == VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "n_self": 0})
+    scored = evaluation.evaluate_checkpoint(tmp_path / "run" / "model.pt", SAMPLE, ["00"], device="cpu")  # its proposals
+    frames = pipeline.Stage2Frames(SAMPLE, ["00"], proposals_dir=root, progress=False)
+    assert scored[51.2]["miou"] == pytest.approx(evaluation.evaluate_ssc(model, frames)[51.2]["miou"])
+    with pytest.raises(ValueError, match="one source of M_out"):
+        evaluation.evaluate_checkpoint(tmp_path / "run" / "model.pt", SAMPLE, ["00"], stage1_checkpoint=STAGE1,
+                                       proposals_dir=root)
+
+
 def test_stage2_loss_is_the_release_sum():
     torch.manual_seed(0)
     logits = torch.randn(1, 20, 4, 4, 2)
@@ -155,6 +177,8 @@ def test_stage2_loss_is_the_release_sum():
     (dict(model="voxformer-s", proposals_dir="p", pos_weight=2.0), "pos_weight applies to the occupancy network"),
     (dict(model="occupancy", preset="huge"), "OccupancyConfig has no preset 'huge'"),
     (dict(model="stage3"), "model must be one of"),
+    (dict(model="voxformer-s", proposals_dir="p", model_options={"n_slf": 0}), r"model_options .*'n_slf'"),
+    (dict(model="voxformer-s", proposals_dir="p", model_options={"proposals": "all"}), "proposals must be one of"),
 ])
 def test_config_errors_name_the_field(kw, message):
     with pytest.raises(ValueError, match=message):

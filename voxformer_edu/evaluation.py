@@ -101,18 +101,19 @@ def evaluate_ssc(model: nn.Module, dataset: Dataset, world: World | None = None,
 
 
 def evaluate_checkpoint(checkpoint, dataset, sequences, stage1_checkpoint=None, depth_dir: str = kitti.DEPTH,
-                        device: str | None = None, progress: bool = False) -> dict:
+                        device: str | None = None, progress: bool = False, proposals_dir=None) -> dict:
     """The benchmark's scores of a trained semantic model on labelled sequences.
 
     Args:
         checkpoint: a VoxFormer-S/T or an LMSCNet* checkpoint.
         dataset: dataset root with the sequences' images, depth maps and voxels/.
         sequences: sequence ids.
-        stage1_checkpoint: VoxFormer's M_out source; None: the stage-1 checkpoint it was
-            trained with (its training config's; a training on proposal files needs this).
+        stage1_checkpoint: VoxFormer's M_out source; None: `proposals_dir`, else the
+            stage-1 checkpoint or proposal files it was trained with (its training config's).
         depth_dir: folder of depth maps under each sequence.
         device: where the models run (None: CUDA when available).
         progress: show progress bars.
+        proposals_dir: VoxFormer: root of the sequences' proposal files instead of stage 1.
 
     Returns:
         {range_m: `metrics.SSCMetrics.compute()` dict} for 12.8, 25.6 and 51.2 m
@@ -129,12 +130,15 @@ def evaluate_checkpoint(checkpoint, dataset, sequences, stage1_checkpoint=None, 
         results = evaluate_ssc(model, frames, progress=progress)
         metrics.check_scored(results, split)  # no score of a split where none is scored
         return results
-    if stage1_checkpoint is None:  # the one it was trained with, relative to the checkpoint's folder
-        stage1_checkpoint = resolve_recorded_path(state.get("train_config", {}).get("stage1_checkpoint"), checkpoint)
-    if stage1_checkpoint is None:
-        raise ValueError(f"{checkpoint}: trained on proposal files; pass the stage-1 checkpoint that gives M_out")
-    stage1 = load_model(stage1_checkpoint, device, kind="occupancy")
-    frames = Stage2Frames(dataset, sequences, model.config.frame_offsets, stage1, depth_dir=depth_dir, progress=progress)
+    if stage1_checkpoint is None and proposals_dir is None:  # what it was trained with, relative to its folder
+        recorded = state.get("train_config", {})
+        stage1_checkpoint = resolve_recorded_path(recorded.get("stage1_checkpoint"), checkpoint)
+        proposals_dir = resolve_recorded_path(recorded.get("proposals_dir"), checkpoint)
+    if (stage1_checkpoint is None) == (proposals_dir is None):
+        raise ValueError(f"{checkpoint}: pass one source of M_out, the stage-1 checkpoint or the proposals folder")
+    stage1 = None if stage1_checkpoint is None else load_model(stage1_checkpoint, device, kind="occupancy")
+    frames = Stage2Frames(dataset, sequences, model.config.frame_offsets, stage1, proposals_dir, depth_dir=depth_dir,
+                          progress=progress)
     results = evaluate_ssc(model, frames, progress=progress)
     metrics.check_scored(results, split)
     return results

@@ -22,8 +22,11 @@ tokens included, in step 5.
 
 Stage 1's occupancy M_out (B, 128, 128, 16) picks the proposals. A preset whose query
 grid is coarser than M_out (`VoxFormerConfig.tiny`, 64 x 64 x 8) max-pools M_out to it:
-a query is proposed when any of its sub-voxels is occupied. A `queries.Proposals` can be
-passed instead of M_out, for the dense and random baselines of the paper's Table 4.
+a query is proposed when any of its sub-voxels is occupied. `VoxFormerConfig.proposals`
+swaps Eq. 2 for the dense or random baselines of the paper's Table 4, and a
+`queries.Proposals` can be passed instead of M_out. With `n_cross = 0` or `n_self = 0`
+(Table 8's ablations) the layers of that attention are left out, and without
+cross-attention the images are not read at all.
 
 Output and evaluation. The logits come out at `output_shape`: the benchmark grid
 256 x 256 x 32 for the paper, 128 x 128 x 16 for `tiny` (trained against the 1:2 target
@@ -59,7 +62,7 @@ from voxformer_edu.kitti import N_CLASSES
 from voxformer_edu.queries import Proposals, VoxelQueries
 
 __all__ = [
-    "OFFSETS_S", "OFFSETS_T", "VoxFormerConfig", "VoxFormer", "OutputHead", "upsample_to_benchmark",
+    "OFFSETS_S", "OFFSETS_T", "VoxFormerConfig", "check_config", "VoxFormer", "OutputHead", "upsample_to_benchmark",
     "parameter_table", "RESNET50_LAYER4_PARAMETERS",
 ]
 
@@ -85,6 +88,8 @@ class VoxFormerConfig:
     frame_offsets: tuple[int, ...] = OFFSETS_S  # frames relative to the current one, current first (OFFSETS_S/_T)
     output_shape: tuple[int, int, int] = GRID_SHAPE  # (X, Y, Z) of the logits; divides the benchmark grid 256 x 256 x 32
     n_classes: int = N_CLASSES  # empty + 19 semantic classes
+    proposals: str = "occupancy"  # which queries attend to the images: Eq. 2's "occupancy" of M_out, or Table 4's
+    # "dense" (every voxel) and "random" (as many voxels as M_out proposes, drawn uniformly; seeded 0 in eval mode)
 
     @property
     def n_frames(self) -> int:
@@ -137,7 +142,7 @@ class VoxFormerConfig:
         return replace(cls.tiny(temporal), query_grid=QUERY_GRID.shape)
 
 
-def _check_config(config: VoxFormerConfig) -> None:
+def check_config(config: VoxFormerConfig) -> None:
     """Consistency checks that would otherwise fail deep inside the forward pass."""
     if config.backbone.out_channels != config.d:
         raise ValueError(
@@ -152,6 +157,11 @@ def _check_config(config: VoxFormerConfig) -> None:
         raise ValueError(f"VoxFormerConfig: output_shape {config.output_shape} must divide the benchmark grid {GRID_SHAPE}")
     if not config.frame_offsets or config.frame_offsets[0] != 0:
         raise ValueError(f"VoxFormerConfig: frame_offsets must start with 0 (the current frame), got {config.frame_offsets}")
+    if config.proposals not in queries.STRATEGIES:
+        raise ValueError(f"VoxFormerConfig: proposals must be one of {queries.STRATEGIES}, got {config.proposals!r}")
+    for name in ("n_cross", "n_self"):
+        if not isinstance(getattr(config, name), int) or getattr(config, name) < 0:
+            raise ValueError(f"VoxFormerConfig: {name} must be an int >= 0 (0: no such layer), got {getattr(config, name)!r}")
 
 
 def upsample_to_benchmark(grid: Tensor) -> Tensor:
@@ -209,7 +219,7 @@ class VoxFormer(nn.Module):
 
     def __init__(self, config: VoxFormerConfig):
         super().__init__()
-        _check_config(config)
+        check_config(config)
         self.config = config
         c = config
         self.backbone = ImageBackbone(c.backbone)
@@ -249,7 +259,9 @@ class VoxFormer(nn.Module):
                 indexed [x, y, z], on the query grid or on a finer grid whose sizes are
                 multiples of it (then max-pooled: a query is proposed when any of its
                 sub-voxels is occupied); or a `queries.Proposals` on the query grid, used
-                as given (e.g. `queries.propose(m, "dense")` or `"random"`).
+                as given (e.g. `queries.propose(m, "dense")` or `"random"`). From a
+                Tensor, `config.proposals` chooses: Eq. 2's occupied voxels, every voxel
+                ("dense"), or as many voxels as are occupied drawn at random ("random").
 
         Returns:
             `queries.Proposals` on the model's device.
@@ -270,7 +282,11 @@ class VoxFormer(nn.Module):
                 f"m_out must be (B, X, Y, Z) with X, Y, Z multiples of the query grid {(h, w, z)}, got {tuple(m_out.shape)}"
             )
         factor = tuple(n // g for n, g in zip(m_out.shape[1:], (h, w, z)))
-        return queries.propose(geometry.downsample_occupancy(m_out, factor))  # (B, h, w, z)
+        occupancy = geometry.downsample_occupancy(m_out, factor)  # (B, h, w, z)
+        if self.config.proposals == "random":  # training draws from torch's stream; evaluation repeats itself
+            generator = None if self.training else torch.Generator(device).manual_seed(0)
+            return queries.random_like(occupancy, generator)
+        return queries.propose(occupancy, self.config.proposals)
 
     def _prepare_inputs(self, images: Tensor, camera: Camera) -> tuple[Tensor, Camera]:
         """Shape checks; everything onto the model's device, the camera in its dtype."""
@@ -312,8 +328,8 @@ class VoxFormer(nn.Module):
         B = images.shape[0]
         grid = self.config.query_grid
 
-        # 1. Image features F^2D of every frame.
-        features = self.image_features(images)  # (B, T, d, Hf, Wf)
+        # 1. Image features F^2D of every frame (none without cross-attention: Table 8's ablation).
+        features = self.image_features(images) if self.cross_layers else None  # (B, T, d, Hf, Wf)
 
         # 2. Query proposals (Eq. 2): Q_p, their positional embeddings and voxel centres.
         proposals = self.propose(m_out)
@@ -358,6 +374,8 @@ class VoxFormer(nn.Module):
             "weights": (B, T, Np, M, 1, P) their attention weights (each head sums to 1);
             "hit": bool (B, T, Np), the views a proposal projects into.
         """
+        if not self.cross_layers:
+            raise ValueError("predict_with_attention: this model has no cross-attention layer (n_cross = 0)")
         # 1. The forward pass, keeping the first cross-attention's inputs.
         seen = {}
         labels = upsample_to_benchmark(self(images, camera, m_out, trace=seen).argmax(1))  # (B, 256, 256, 32)

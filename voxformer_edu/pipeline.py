@@ -298,7 +298,9 @@ def predict_proposals(checkpoint, dataset, sequences, out, depth_dir: str = kitt
     `predict_labels(proposals_dir=...)` read, so stage 1 runs once per frame.
 
     Args:
-        checkpoint: an occupancy-network checkpoint (model.pt or checkpoint.pt).
+        checkpoint: an occupancy-network checkpoint (model.pt or checkpoint.pt); None
+            writes M_in itself max-pooled to 1:2 (a voxel occupied when any of its eight
+            is), the proposals without depth correction of the paper's Table 8.
         dataset: dataset root with sequences/XX/ depth maps and calib.txt.
         sequences: sequence ids.
         out: root to write under (may be the dataset root).
@@ -309,11 +311,15 @@ def predict_proposals(checkpoint, dataset, sequences, out, depth_dir: str = kitt
     Returns:
         The paths written, in order.
     """
-    stage1 = load_model(checkpoint, default_device(device), kind="occupancy")
+    stage1 = None if checkpoint is None else load_model(checkpoint, default_device(device), kind="occupancy")
     written = []
-    for item in _depth_items(dataset, sequences, depth_dir, "stage 1", progress):
+    for item in _depth_items(dataset, sequences, depth_dir, "stage 1" if stage1 else "M_in", progress):
         path = kitti.frame_path(out, item["sequence"], kitti.PROPOSALS, item["frame"], ".bin")
-        write_proposals(path, occupancy_of(stage1, m_in_of(item)))
+        grid = m_in_of(item)  # (256, 256, 32)
+        if stage1 is None:
+            write_proposals(path, geometry.downsample_occupancy(torch.from_numpy(grid)[None])[0])  # (128, 128, 16)
+        else:
+            write_proposals(path, occupancy_of(stage1, grid))
         written.append(path)
     return written
 

@@ -40,7 +40,7 @@ import torch.nn as nn
 
 from voxformer_edu.grid import QUERY_GRID
 
-__all__ = ["STRATEGIES", "Proposals", "propose", "gather", "scatter", "index_to_voxel", "VoxelQueries"]
+__all__ = ["STRATEGIES", "Proposals", "propose", "random_like", "gather", "scatter", "index_to_voxel", "VoxelQueries"]
 
 STRATEGIES = ("occupancy", "dense", "random")
 
@@ -115,6 +115,28 @@ def propose(m_out: torch.Tensor, strategy: str = "occupancy", ratio: float | Non
             for _ in range(B)
         ]
     return _pad(indices, device)
+
+
+def random_like(m_out: torch.Tensor, generator: torch.Generator | None = None) -> Proposals:
+    """Table 4's random baseline at the occupancy proposals' ratio: for each sample as many
+    voxels as `m_out` has occupied (Eq. 2's count), drawn uniformly without replacement.
+
+    Args:
+        m_out: Tensor of shape (B, h, w, z) as in `propose`.
+        generator: torch.Generator seeding the draws; None uses torch's global generator.
+
+    Returns:
+        `Proposals` with indices in ascending order, count[b] = the occupied voxels of m_out[b].
+    """
+    if m_out.ndim != 4:
+        raise ValueError(f"random_like: m_out must have shape (B, h, w, z), got {tuple(m_out.shape)}")
+    B, h, w, z = m_out.shape
+    n_q = h * w * z
+    counts = (m_out != 0).reshape(B, n_q).sum(1).tolist()  # B x Np_b
+    rng_device = generator.device if generator is not None else m_out.device
+    indices = [torch.randperm(n_q, generator=generator, device=rng_device)[:n].sort().values.to(m_out.device)
+               for n in counts]
+    return _pad(indices, m_out.device)
 
 
 def gather(queries_table: torch.Tensor, proposals: Proposals) -> torch.Tensor:

@@ -67,7 +67,7 @@ from __future__ import annotations
 import math
 import pickle
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -80,9 +80,11 @@ from voxformer_edu.checkpoint import (MODELS, _first_line, build_model, load_che
 from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.distributed import World
 from voxformer_edu.evaluation import evaluate_ssc, evaluate_stage1, scalar_scores
+from voxformer_edu.model import VoxFormerConfig
+from voxformer_edu.model import check_config as check_voxformer_config
 from voxformer_edu.pipeline import Stage1Frames, Stage2Frames, camera_of, load_model
 
-__all__ = ["TrainConfig", "CLASS_WEIGHTS", "ConfigError", "check_config", "canonical_config", "recorded_config",
+__all__ = ["TrainConfig", "CLASS_WEIGHTS", "ConfigError", "check_config", "configured_model", "canonical_config", "recorded_config",
            "lr_at", "EpochSampler", "stage2_class_weights", "make_optimizer", "TrainingDiverged", "train"]
 
 CLASS_WEIGHTS = ("semantickitti", "dataset")  # the sources of Eq. 6's class weights
@@ -124,6 +126,8 @@ class TrainConfig:
     proposals_dir: str | None = None  # VoxFormer: root of sequences/XX/proposals/NNNNNN.bin (or stage1_checkpoint)
     class_weights: str = "semantickitti"  # semantic models: Eq. 6's w_c from "semantickitti" or "dataset" (see above)
     pretrained: str | None = None  # VoxFormer, paper preset: local torchvision ResNet-50 weights (.pth)
+    model_options: dict = field(default_factory=dict)  # fields of the preset's model config to replace, e.g.
+    # {"n_self": 0} or {"proposals": "random"} for the ablations (benchmarks/ablate.py)
 
     @classmethod
     def paper(cls, **overrides) -> "TrainConfig":
@@ -171,8 +175,15 @@ def check_config(cfg: TrainConfig) -> None:
     try:
         model_config(cfg.model, cfg.preset, cfg.pretrained)  # the preset exists (and takes `pretrained`)
     except ValueError as exc:
-        field = "pretrained" if "pretrained" in str(exc) else "preset"
-        raise ConfigError(field, f"TrainConfig.{field}: {exc}") from None
+        name = "pretrained" if "pretrained" in str(exc) else "preset"
+        raise ConfigError(name, f"TrainConfig.{name}: {exc}") from None
+    try:
+        config = configured_model(cfg)  # the options name fields of the model's config
+        if isinstance(config, VoxFormerConfig):
+            check_voxformer_config(config)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError("model_options", f"TrainConfig.model_options {cfg.model_options}: {_first_line(exc)}") \
+            from None
     for name in ("steps", "batch_size", "checkpoint_every", "val_every"):
         _check_number(cfg, name, 1, strict=False, integer=True)
     for name in ("warmup_steps", "seed"):
@@ -208,6 +219,16 @@ def check_config(cfg: TrainConfig) -> None:
 
 
 _PATHS = ("dataset", "out", "stage1_checkpoint", "proposals_dir", "pretrained")  # the fields that name files
+
+
+def configured_model(cfg: TrainConfig):
+    """The config of the model `cfg` trains: its preset's, with `cfg.model_options` replaced."""
+    config = model_config(cfg.model, cfg.preset, cfg.pretrained)
+    if not isinstance(cfg.model_options, dict):
+        raise TypeError(f"a dict of model config fields is needed, got a {type(cfg.model_options).__name__}")
+    if "frame_offsets" in cfg.model_options:
+        raise ValueError("frame_offsets follow the model (voxformer-s or voxformer-t), not an option")
+    return replace(config, **cfg.model_options)
 
 
 def canonical_config(cfg: TrainConfig) -> TrainConfig:
@@ -404,7 +425,7 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
     # 1. The model (the same initialisation on every rank) and its optimiser.
     torch.manual_seed(cfg.seed)
     try:
-        net = build_model(cfg.model, model_config(cfg.model, cfg.preset, cfg.pretrained)).to(device)
+        net = build_model(cfg.model, configured_model(cfg)).to(device)
     except (pickle.UnpicklingError, EOFError, RuntimeError, AttributeError, TypeError, ValueError) as exc:
         if cfg.pretrained is None:
             raise
