@@ -22,25 +22,44 @@ import torch
 
 from measure import in_child, machine, peak_mb, reset_peak
 
-from voxformer_edu import losses, pipeline
+from voxformer_edu import checkpoint, geometry, losses, pipeline, train
+from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.model import VoxFormer, VoxFormerConfig
 from voxformer_edu.resources import checkpoint_path, sample_root
 
 
-def step_cost(preset: str, repeats: int) -> dict:
-    """Median step and forward times (s) and the peak memory (MiB) of one preset."""
+def step_cost(kind: str, config, repeats: int, m_in_proposals: bool = False) -> dict:
+    """Median step and forward times (s) and the peak memory (MiB) of one model.
+
+    Args:
+        kind: "voxformer-s", "voxformer-t" or "lmscnet" (a key of `checkpoint.MODELS`).
+        config: its `VoxFormerConfig` or `OccupancyConfig`.
+        repeats: timed steps (and forward passes) after two warm-up steps.
+        m_in_proposals: VoxFormer proposed by raw-depth M_in pooled to 0.4 m, not M_out.
+    """
     torch.manual_seed(0)
     stage1 = pipeline.load_model(checkpoint_path("stage1_tiny"), kind="occupancy")
-    frames = pipeline.Stage2Frames(sample_root(), ["00"], stage1=stage1, progress=False)
-    batch = torch.utils.data.default_collate([frames[0]])
-    camera, target = pipeline.camera_of(batch), batch["target_1_2"]
-    net = VoxFormer(getattr(VoxFormerConfig, preset)()).train()
+    net = checkpoint.build_model(kind, config).train()
+    if isinstance(net, VoxFormer):
+        frames = pipeline.Stage2Frames(sample_root(), ["00"], config.frame_offsets, stage1=stage1, progress=False)
+        batch = torch.utils.data.default_collate([frames[0]])
+        camera = pipeline.camera_of(batch)
+        occupancy = batch["m_out"]  # (1, 128, 128, 16)
+        if m_in_proposals:
+            item = SemanticKittiSSC(sample_root(), ["00"], images=False, targets=False)[0]  # frame 0's depth map
+            occupancy = geometry.downsample_occupancy(torch.from_numpy(pipeline.m_in_of(item))[None])  # (1, 128, 128, 16)
+
+        def forward():
+            return net(batch["images"], camera, occupancy)  # (1, 20, X, Y, Z)
+    else:
+        batch = torch.utils.data.default_collate([pipeline.Stage1Frames(sample_root(), ["00"], progress=False)[0]])
+
+        def forward():
+            return net(batch["m_in"])  # (1, 20, 128, 128, 16)
+    target = batch[train.target_key(net)]
     weights = losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES)
     params = [p for p in net.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW(params, lr=1e-3, weight_decay=0.01)
-
-    def forward():
-        return net(batch["images"], camera, batch["m_out"])  # (1, 20, 128, 128, 16)
 
     def step():
         loss = losses.ssc_loss(forward(), target, weights)["loss"]
@@ -65,7 +84,7 @@ def step_cost(preset: str, repeats: int) -> dict:
     with torch.no_grad():
         forward_s = median_time(forward)
     return {"step": step_s, "forward": forward_s, "peak": peak, "added": peak - before,
-            "queries": net.config.queries.n_voxels, "parameters": sum(p.numel() for p in net.parameters())}
+            "parameters": sum(p.numel() for p in net.parameters())}
 
 
 def main() -> None:
@@ -77,7 +96,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.child:  # a fresh process per preset: no memory reused from an earlier one
         torch.set_num_threads(args.threads)
-        print(json.dumps(step_cost(args.child, args.repeats)))
+        print(json.dumps(step_cost("voxformer-s", getattr(VoxFormerConfig, args.child)(), args.repeats)))
         return
     print(f"Machine: {machine()}\n")
     print(f"One VoxFormer-S training step (forward, ssc_loss, backward, clip, AdamW), batch 1, frame 0 of the sample, "
@@ -88,8 +107,8 @@ def main() -> None:
         r = in_child(__file__, "--child", preset, "--threads", str(args.threads), "--repeats", str(args.repeats))
         if "error" in r:
             raise SystemExit(f"{preset}: {r['error']}")
-        grid = " x ".join(map(str, getattr(VoxFormerConfig, preset)().query_grid))
-        print(f"| {preset} | {grid} | {r['queries']:,} | {r['parameters']:,} | {r['step']:.2f} s | {r['forward']:.2f} s "
+        queries = getattr(VoxFormerConfig, preset)().queries
+        print(f"| {preset} | {' x '.join(map(str, queries.shape))} | {queries.n_voxels:,} | {r['parameters']:,} | {r['step']:.2f} s | {r['forward']:.2f} s "
               f"| {r['peak']:.0f} MiB |")
 
 

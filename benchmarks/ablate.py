@@ -1,0 +1,224 @@
+"""The paper's ablations at our scale (Table 4: which queries; Table 8: which parts): every
+variant trained on the same data with the same schedule and seeds, scored on the validation
+sequences, and timed per training step.
+
+    python benchmarks/ablate.py --dataset data/synth --stage1-checkpoint checkpoints/stage1_tiny/model.pt \\
+        --seeds 0 1 [--variants voxformer_s no_self_attention ...] [--steps 400] [--runs runs/ablations]
+    python benchmarks/ablate.py --collect [--runs runs/ablations]      # gather what is done
+    python benchmarks/ablate.py --dataset data_samples --train-sequences 00 --val-sequences 00 \
+        --preset tiny --steps 2 --repeats 1 --runs /tmp/ablations --results /tmp/ablations.json  # a try-out
+
+Each (variant, seed) trains into RUNS/VARIANT/seed_S, one thread: resumed from its
+checkpoint.pt when one is there (a stopped run continues bit for bit), scored when its model.pt
+is there, skipped when its result.json is. A run's result.json holds its scores per range
+(fractions in [0, 1]), the median time of one training step and the peak memory it adds,
+measured in a fresh process on frame 0 of the bundled sample (`bench_step.step_cost`). At the
+end every result under RUNS is gathered into results/ablations.json, with the command, commit,
+machine and the paper's rows. Two invocations with disjoint seeds or variants run side by side.
+
+The variants (`VARIANTS`): the reference VoxFormer-S small; without depth correction (raw-depth
+M_in pooled to 0.4 m as the proposals); random proposals (as many voxels as M_out proposes,
+drawn uniformly) and dense queries (all 262,144 voxels); without cross-attention; without
+self-attention; VoxFormer-T small (needs full sequences: the earlier frames' images);
+LMSCNet* at paper size; and raw-depth M_in itself (no training, no semantics).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from measure import in_child, machine
+
+from voxformer_edu import evaluation, files, kitti, metrics, pipeline, train
+
+REPO = Path(__file__).resolve().parent.parent
+TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", *(f"{i:02d}" for i in range(10, 44)))  # the 400 labelled frames
+VAL_SEQUENCES = ("08", "09")  # generated with seed 2, like checkpoints/validation.json's
+RANGES = ("12.8", "25.6", "51.2")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the ablation table."""
+
+    description: str
+    model: str = "voxformer-s"  # a key of checkpoint.MODELS; None: not trained (raw depth)
+    preset: str = "small"
+    options: dict = field(default_factory=dict)  # TrainConfig.model_options
+    proposals: str = "m_out"  # VoxFormer's M_out source: "m_out" (stage 1) or "m_in" (raw depth, no correction)
+
+
+VARIANTS = {
+    "voxformer_s": Variant("VoxFormer-S small: 0.4 m queries proposed by stage 1's M_out (the reference row)"),
+    "m_in_proposals": Variant("without depth correction: raw-depth M_in pooled to 0.4 m proposes the queries",
+                              proposals="m_in"),
+    "random_proposals": Variant("random queries: as many voxels as M_out proposes, drawn uniformly",
+                                options={"proposals": "random"}),
+    "dense_queries": Variant("dense queries: all 128 x 128 x 16 voxels attend to the image",
+                             options={"proposals": "dense"}),
+    "no_cross_attention": Variant("without cross-attention: the queries never see the image", options={"n_cross": 0}),
+    "no_self_attention": Variant("without self-attention: no voxel-to-voxel attention", options={"n_self": 0}),
+    "voxformer_t": Variant("VoxFormer-T small: the current and 4 earlier images (offsets -12, -9, -6, -3)",
+                           model="voxformer-t"),
+    "lmscnet": Variant("LMSCNet*: stage 1's network at paper size with a 20-class head, on M_in alone",
+                       model="lmscnet", preset="paper"),
+    "m_in": Variant("raw depth M_in on the benchmark grid (not trained, no semantics)", model=None),
+}
+
+# The paper's rows (SemanticKITTI val, 51.2 m, %; memory in GB of GPU memory in training).
+PAPER = {
+    "table4": {"dense": {"iou": 34.6, "miou": 10.1, "memory_gb": 18.5},
+               "random_10": {"iou": 24.6, "miou": 3.8, "memory_gb": 14.4},
+               "random_50": {"iou": 33.9, "miou": 9.5, "memory_gb": 16.3},
+               "occupancy": {"iou": 44.0, "miou": 12.4, "memory_gb": 14.6}},
+    "table8": {"ours": {"iou": 44.02, "miou": 12.35},
+               "without_depth_estimation": {"iou": 34.64, "miou": 10.14},
+               "without_depth_correction": {"iou": 36.95, "miou": 11.36},
+               "without_cross_attention": {"iou": 32.74, "miou": 9.94},
+               "without_self_attention": {"iou": 43.73, "miou": 10.70}},
+    "table1": {name: {r: {k: metrics.PAPER_TABLE1[name][float(r)][k] for k in ("iou", "miou")} for r in RANGES}
+               for name in ("LMSCNet*", "VoxFormer-S", "VoxFormer-T")},
+}
+
+
+def preset(v: Variant, args) -> str:
+    """The variant's preset, or `--preset` for the VoxFormer variants (a quick run at "tiny")."""
+    return args.preset if args.preset and v.model in ("voxformer-s", "voxformer-t") else v.preset
+
+
+def train_config(name: str, seed: int, args, run: Path) -> train.TrainConfig:
+    """The variant's training: the small VoxFormer-S recipe (AdamW, lr 1e-3 after a linear
+    warm-up of a twelfth of the steps, then cosine; batch 1; Eq. 6's weights from the
+    training targets) at `args.steps`."""
+    v = VARIANTS[name]
+    source = ({"proposals_dir": str(Path(args.runs) / "raw_depth_proposals")} if v.proposals == "m_in"
+              else {"stage1_checkpoint": str(args.stage1_checkpoint)})
+    return train.TrainConfig(
+        model=v.model, preset=preset(v, args), dataset=str(args.dataset), train_sequences=tuple(args.train_sequences),
+        val_sequences=(), steps=args.steps, batch_size=1, lr=1e-3, warmup_steps=max(1, round(args.steps / 12)),
+        seed=seed, checkpoint_every=50, out=str(run), class_weights="dataset", model_options=dict(v.options),
+        **(source if v.model != "lmscnet" else {}))
+
+
+def scores(results: dict) -> dict:
+    """{range: {"iou", "precision", "recall", "miou"}} as fractions (miou None without semantics)."""
+    plain = metrics.results_to_json(results)["ranges"]
+    return {r: {k: plain[r][k] for k in ("iou", "precision", "recall", "miou")} for r in RANGES}
+
+
+def raw_depth_scores(args) -> dict:
+    """M_in itself against the benchmark target (completion only: mIoU is None)."""
+    frames = pipeline.Stage1Frames(args.dataset, args.val_sequences, progress=False, full_target=True)
+    stage1 = pipeline.load_model(args.stage1_checkpoint, kind="occupancy")
+    result = scores(evaluation.evaluate_stage1(stage1, frames)["m_in_full"])
+    return {r: {**s, "miou": None} for r, s in result.items()}
+
+
+def step_cost(name: str, preset_name: str, repeats: int) -> dict:
+    """Median training-step time (s) and peak memory (MiB) of a variant, on the sample."""
+    import bench_step  # the benchmark of one step, beside this script
+
+    v = VARIANTS[name]
+    config = train.configured_model(train.TrainConfig(model=v.model, preset=preset_name, model_options=dict(v.options)))
+    return bench_step.step_cost(v.model, config, repeats, m_in_proposals=v.proposals == "m_in")
+
+
+def run_one(name: str, seed: int, args) -> Path:
+    """Train, score and time one (variant, seed); returns its result.json."""
+    v = VARIANTS[name]
+    run = Path(args.runs) / name / f"seed_{seed}"
+    result = run / "result.json"
+    if result.exists():
+        return result
+    entry = {"seed": seed}
+    if v.model is None:
+        entry.update(ranges=raw_depth_scores(args), step_seconds=None, peak_memory_mib=None, train_seconds=None)
+    else:
+        if v.proposals == "m_in":
+            m_in_proposals(args)
+        cfg = train_config(name, seed, args, run)
+        if not (run / "model.pt").exists():
+            resume = (run / "checkpoint.pt").exists()
+            t0 = time.perf_counter()
+            train.train(cfg, resume=resume, device="cpu")
+            entry["train_seconds"] = None if resume else round(time.perf_counter() - t0, 1)  # a resumed run: unknown
+        entry["ranges"] = scores(evaluation.evaluate_checkpoint(run / "model.pt", args.dataset, args.val_sequences,
+                                                                device="cpu"))
+        cost = in_child(__file__, "--child", name, "--preset", cfg.preset, "--repeats", str(args.repeats))
+        if "error" in cost:
+            raise SystemExit(f"{name}: timing the step {cost['error']}")
+        entry.update(step_seconds=round(cost["step"], 3), peak_memory_mib=round(cost["peak"], 1),
+                     step_memory_mib=round(cost["added"], 1), steps=cfg.steps, preset=cfg.preset)
+    files.atomic_write(result, lambda tmp: Path(tmp).write_text(json.dumps(entry, indent=1) + "\n"))
+    return result
+
+
+def m_in_proposals(args) -> None:
+    """Raw-depth proposals of the training and validation frames, written once."""
+    root = Path(args.runs) / "raw_depth_proposals"
+    done = root / "complete"
+    if not done.exists():
+        sequences = sorted({kitti.sequence_name(s) for s in [*args.train_sequences, *args.val_sequences]})
+        pipeline.predict_proposals(None, args.dataset, sequences, root, progress=False)
+        done.write_text("written by benchmarks/ablate.py\n")
+
+
+def collect(args) -> dict:
+    """Every result.json under RUNS in the schema of results/ablations.json."""
+    variants = {}
+    for name, v in VARIANTS.items():
+        runs = sorted((json.loads(p.read_text()) for p in (Path(args.runs) / name).glob("seed_*/result.json")),
+                      key=lambda r: r["seed"])
+        if runs:
+            variants[name] = {"description": v.description, "model": v.model, "model_options": v.options,
+                              "proposals": v.proposals, "runs": runs}
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                                check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    return {"command": " ".join(["python", "benchmarks/ablate.py", *sys.argv[1:]]), "commit": commit,
+            "machine": machine(), "threads": 1, "train_sequences": list(args.train_sequences),
+            "val_sequences": list(args.val_sequences), "paper": PAPER, "variants": variants}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", default="data/synth", help="root with the training and validation sequences")
+    parser.add_argument("--stage1-checkpoint", default=str(REPO / "checkpoints" / "stage1_tiny" / "model.pt"))
+    parser.add_argument("--train-sequences", nargs="+", default=list(TRAIN_SEQUENCES))
+    parser.add_argument("--val-sequences", nargs="+", default=list(VAL_SEQUENCES))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--steps", type=int, default=400, help="optimiser steps of every run (400)")
+    parser.add_argument("--preset", default=None, help="the VoxFormer variants' preset (default: small)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed steps per variant (median)")
+    parser.add_argument("--runs", default="runs/ablations", help="folder of the runs")
+    parser.add_argument("--results", default=str(REPO / "results" / "ablations.json"))
+    parser.add_argument("--collect", action="store_true", help="only gather the finished runs into --results")
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    if args.child:  # a fresh process per timing: no memory reused from the training
+        print(json.dumps(step_cost(args.child, args.preset, args.repeats)))
+        return
+    if not args.collect:
+        for seed in args.seeds:
+            for name in args.variants:
+                print(f"{name}, seed {seed}: {run_one(name, seed, args)}", flush=True)
+    payload = collect(args)
+    files.atomic_write(args.results, lambda tmp: Path(tmp).write_text(json.dumps(payload, indent=1) + "\n"))
+    done = ", ".join(f"{name} ({len(v['runs'])} runs)" for name, v in payload["variants"].items())
+    print(f"wrote {args.results}: {done}")
+
+
+if __name__ == "__main__":
+    main()
