@@ -7,7 +7,9 @@ Cases: (a) 3D self-attention, the paper's 128 x 128 x 16 query grid as values an
 queries (262,144), at the tiny model's widths (M = 4 heads, P = 4 points, D = 8 channels
 per head); (b) 2D cross-attention at the paper's size, one level of 24 x 77 image
 features, M = 8, P = 8, D = 16, Nq = 28,706 (the occupancy proposals of a sample frame);
-(c) the same at the tiny widths. Locations are uniform over the map, weights a softmax
+(c) the same at the tiny widths. Three formulations: the reference, the fast op on its
+PyTorch path and the fast op through its compiled kernel (VOXFORMER_EDU_KERNEL=compiled,
+CPU only; its build is not timed). Locations are uniform over the map, weights a softmax
 over P, batch 1; the time is one call, its output's backward (a fixed random gradient)
 included, median of --repeats.
 
@@ -79,7 +81,11 @@ def step(op, value, spatial_shapes, locations, weights, grad) -> None:
 def cost(case: str, formulation: str, device: str, repeats: int) -> dict:
     """Median time (s) and most memory added (MiB) of `repeats` forward + backward calls."""
     value, spatial_shapes, locations, weights, grad = inputs(case, device)
-    op = OPS[(len(CASES[case][0]), formulation)]
+    if formulation == "compiled":
+        os.environ["VOXFORMER_EDU_KERNEL"] = "compiled"
+        if attention_core.compiled_kernel() is None:  # built (or loaded from the cache) before timing
+            raise RuntimeError("the compiled kernel cannot be built here")
+    op = OPS[(len(CASES[case][0]), "reference" if formulation == "reference" else "fast")]
     times, added = [], []
     if device == "cuda":
         step(op, value, spatial_shapes, locations, weights, grad)  # warm-up: kernels, allocator
@@ -119,15 +125,23 @@ def size_label(case: str) -> str:
 
 
 def row(case: str, device: str, args) -> str:
-    r = {f: measure({"case": case, "formulation": f, "device": device}, args) for f in ("reference", "fast")}
+    formulations = ("reference", "fast") + (("compiled",) if device == "cpu" else ())
+    r = {f: measure({"case": case, "formulation": f, "device": device}, args) for f in formulations}
     name = f"{case}, {device.upper() if device == 'cuda' else 'CPU'}"
-    if "error" in r["reference"] or "error" in r["fast"]:
-        errors = "; ".join(f"{f}: {r[f]['error']}" for f in r if "error" in r[f])
-        return f"| {name} | {size_label(case)} | {errors} | – | – | – | – | – |"
-    ref, fast = r["reference"], r["fast"]
-    return (f"| {name} | {size_label(case)} | {ref['time']:.3f} s | {fast['time']:.3f} s "
-            f"| {ref['time'] / fast['time']:.2f}x | {ref['memory']:.0f} MiB | {fast['memory']:.0f} MiB "
-            f"| {fast['memory'] / max(ref['memory'], 1e-9):.2f} |")
+    ref = r["reference"]
+    if "error" in ref:
+        return f"| {name} | {size_label(case)} | {ref['error']} |" + " – |" * 9
+
+    def cells(f: str) -> str:  # time, speed-up, memory, memory ratio of one fast formulation
+        if f not in r:
+            return "– | – | – | –"
+        if "error" in r[f]:
+            return f"{r[f]['error']} | – | – | –"
+        t, mem = r[f]["time"], r[f]["memory"]
+        return f"{t:.3f} s | {ref['time'] / t:.2f}x | {mem:.0f} MiB | {mem / max(ref['memory'], 1e-9):.2f}"
+
+    return (f"| {name} | {size_label(case)} | {ref['time']:.3f} s | {ref['memory']:.0f} MiB "
+            f"| {cells('fast')} | {cells('compiled')} |")
 
 
 def main() -> None:
@@ -149,10 +163,12 @@ def main() -> None:
         print(f"GPU: {torch.cuda.get_device_name()}")
     print(f"\nDeformable attention core (Eq. 3), forward + backward, batch 1, median of {args.repeats} calls, each "
           "formulation in a fresh process. Reference: grid_sample per level and a weighted sum of the stacked "
-          "samples (deformable_attention_core*_reference); fast: deformable_attention_core*. Memory: the most "
-          "the call adds (output, input gradients and intermediates).\n")
-    print("| op | size | reference time | fast time | speed-up | reference memory | fast memory | ratio |")
-    print("|---|---|---|---|---|---|---|---|")
+          "samples (deformable_attention_core*_reference); fast: deformable_attention_core* on its PyTorch path; "
+          "compiled: the same through its compiled kernel (VOXFORMER_EDU_KERNEL=compiled). Memory: the most the "
+          "call adds (output, input gradients and intermediates); speed-ups and ratios against the reference.\n")
+    print("| op | size | reference time | reference memory | fast time | speed-up | fast memory | ratio "
+          "| compiled time | speed-up | compiled memory | ratio |")
+    print("|---" * 12 + "|")
     for device in devices:
         for case in CASES:
             print(row(case, device, args), flush=True)

@@ -1,6 +1,8 @@
 """The fast Eq. 3 core (attention_core.deformable_attention_core / _3d) against its plain
 grid_sample formulation (the *_reference functions): outputs and the gradients w.r.t.
-all three tensor inputs, hand-computed values, gradcheck, determinism and bad inputs."""
+all three tensor inputs, hand-computed values, gradcheck, determinism and bad inputs.
+Every test runs with both implementations of the fast core (VOXFORMER_EDU_KERNEL: the
+PyTorch path and the compiled kernel, which is skipped where it cannot be built)."""
 
 import math
 
@@ -12,6 +14,15 @@ from voxformer_edu import attention_core as core
 torch.set_num_threads(1)
 
 FAST = {2: core.deformable_attention_core, 3: core.deformable_attention_core_3d}
+
+
+@pytest.fixture(autouse=True, params=core.KERNELS)
+def kernel(request, monkeypatch):
+    """Each test once per implementation of the fast core."""
+    monkeypatch.setenv("VOXFORMER_EDU_KERNEL", request.param)
+    if request.param == "compiled" and core.compiled_kernel() is None:
+        pytest.skip("the compiled kernel cannot be built here (a C++ compiler and ninja are needed)")
+    return request.param
 REFERENCE = {2: core.deformable_attention_core_reference, 3: core.deformable_attention_core_3d_reference}
 
 
@@ -249,3 +260,31 @@ def test_fast_rejects_bad_inputs(dims, bad, message):
         locations = torch.zeros(*locations.shape[:-1], 5 - dims)  # the other op's (x, y(, z))
     with pytest.raises(ValueError, match=message):
         FAST[dims](value, spatial_shapes, locations, weights)
+
+
+def test_the_chosen_kernel_runs(kernel):
+    value, spatial_shapes, locations, weights = random_inputs([(3, 4, 2)])
+    out = core.deformable_attention_core_3d(value.requires_grad_(), spatial_shapes, locations, weights)
+    assert core.kernel() == kernel
+    assert out.grad_fn.name() == ("_CompiledCoreBackward" if kernel == "compiled" else "_DeformableAttentionCoreBackward")
+
+
+def test_an_unknown_kernel_is_named(monkeypatch):
+    monkeypatch.setenv("VOXFORMER_EDU_KERNEL", "cuda")
+    with pytest.raises(ValueError, match=r"VOXFORMER_EDU_KERNEL='cuda': expected one of \('torch', 'compiled'\)"):
+        core.deformable_attention_core(*random_inputs([(3, 4)]))
+
+
+def test_a_kernel_that_cannot_be_built_falls_back_with_a_warning(monkeypatch):
+    from torch.utils import cpp_extension
+
+    def no_compiler(*args, **kwargs):
+        raise RuntimeError("Ninja is required to load C++ extensions")
+
+    monkeypatch.setattr(cpp_extension, "load", no_compiler)
+    monkeypatch.setattr(core, "_BUILT", {})
+    monkeypatch.setenv("VOXFORMER_EDU_KERNEL", "compiled")
+    inputs = random_inputs([(3, 4)])
+    with pytest.warns(UserWarning, match="could not be built .*Ninja is required.*using the PyTorch path"):
+        out = core.deformable_attention_core(*inputs)
+    torch.testing.assert_close(out, core.deformable_attention_core_reference(*inputs))

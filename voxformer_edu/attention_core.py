@@ -27,6 +27,14 @@ Two formulations of the same op:
   gradient with the corner values, interpolated (or differenced) one axis at a time.
   Beyond its inputs, outputs and gradients, the op holds one padded map and chunk-sized
   temporaries, and its results are deterministic (no atomic adds, a stable sort).
+- An optional compiled CPU kernel (`csrc/deformable_core.cpp`) of the same op, used by
+  the two functions above instead when the environment variable VOXFORMER_EDU_KERNEL is
+  "compiled": one loop over the points of every (sample, head) that reads the corners
+  directly, the backward pass one (sample, head) block per thread, so deterministic at
+  any thread count. torch builds it on first use with its C++ extension tools (a C++
+  compiler and ninja; about a minute, cached in ~/.cache/torch_extensions). Where it
+  cannot be built, a warning says why and the PyTorch path runs. The default ("torch")
+  never compiles anything: the notebooks and tests run the same everywhere.
 - `deformable_attention_core_reference` / `deformable_attention_core_3d_reference`, the
   plain formulation that the tests compare against: `F.grid_sample` per level, then a
   weighted sum of the stacked (samples × channels) tensor, differentiated by autograd.
@@ -35,6 +43,9 @@ Two formulations of the same op:
 from __future__ import annotations
 
 import math
+import os
+import warnings
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
@@ -43,6 +54,9 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 __all__ = [
+    "KERNELS",
+    "kernel",
+    "compiled_kernel",
     "deformable_attention_core",
     "deformable_attention_core_3d",
     "deformable_attention_core_reference",
@@ -352,6 +366,69 @@ class _DeformableAttentionCore(torch.autograd.Function):
         return grad_value, None, grad_locations, grad_weights
 
 
+KERNELS = ("torch", "compiled")  # the values of VOXFORMER_EDU_KERNEL
+_BUILT: dict = {}  # the compiled module once built (or the reason it could not be)
+
+
+def kernel() -> str:
+    """The implementation the fast core uses: VOXFORMER_EDU_KERNEL, "torch" (default) or "compiled"."""
+    name = os.environ.get("VOXFORMER_EDU_KERNEL", "torch")
+    if name not in KERNELS:
+        raise ValueError(f"VOXFORMER_EDU_KERNEL={name!r}: expected one of {KERNELS}")
+    return name
+
+
+def compiled_kernel():
+    """The compiled CPU kernel of csrc/deformable_core.cpp, built on first use; None (with a
+    warning, once) where it cannot be built, e.g. without a C++ compiler."""
+    if "module" not in _BUILT:
+        try:
+            from torch.utils import cpp_extension
+
+            source = Path(__file__).resolve().parent / "csrc" / "deformable_core.cpp"
+            _BUILT["module"] = cpp_extension.load("voxformer_edu_deformable_core", [str(source)],
+                                                  extra_cflags=["-O3"], verbose=False)
+        except Exception as exc:  # no compiler, no ninja, a failed build: the PyTorch path runs
+            _BUILT["module"] = None
+            warnings.warn(f"VOXFORMER_EDU_KERNEL=compiled: the kernel could not be built ({type(exc).__name__}: "
+                          f"{str(exc).strip().splitlines()[-1][:200] if str(exc).strip() else ''}); "
+                          "using the PyTorch path", stacklevel=3)
+    return _BUILT["module"]
+
+
+class _CompiledCore(torch.autograd.Function):
+    """Eq. 3 through the compiled kernel (CPU, float32 or float64)."""
+
+    @staticmethod
+    def forward(ctx, module, value: Tensor, shapes: Tensor, starts: Tensor, locations: Tensor, weights: Tensor) -> Tensor:
+        value, locations, weights = value.contiguous(), locations.contiguous(), weights.contiguous()
+        ctx.module = module
+        ctx.save_for_backward(value, shapes, starts, locations, weights)
+        N, _, M, D = value.shape
+        return module.forward(value, shapes, starts, locations, weights).view(N, -1, M * D)  # (N, Lq, M·D)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        value, shapes, starts, locations, weights = ctx.saved_tensors
+        N, _, M, D = value.shape
+        grad = grad_out.reshape(N, -1, M, D)  # (N, Lq, M, D)
+        grad_value, grad_locations, grad_weights = ctx.module.backward(grad, value, shapes, starts, locations, weights)
+        return None, grad_value, None, None, grad_locations, grad_weights
+
+
+def _core(value: Tensor, shapes: tuple, locations: Tensor, weights: Tensor) -> Tensor:
+    """The fast core: the compiled kernel when chosen and usable, else the PyTorch path."""
+    if kernel() == "compiled" and value.device.type == "cpu" and value.dtype in (torch.float32, torch.float64) \
+            and locations.dtype == value.dtype == weights.dtype:
+        module = compiled_kernel()
+        if module is not None:
+            sizes = torch.tensor(shapes, dtype=torch.int64)  # (L, dims)
+            starts = torch.cumsum(sizes.prod(1), 0) - sizes.prod(1)  # (L,) first row of each map
+            return _CompiledCore.apply(module, value, sizes, starts, locations, weights)
+    return _DeformableAttentionCore.apply(value, shapes, locations, weights)
+
+
 def _blocks(shapes: tuple, N: int, M: int):
     """Every (batch n, head m, level, slice of value rows, `_Grid`) the fast path visits."""
     grids, slices, start = [], [], 0
@@ -395,7 +472,7 @@ def deformable_attention_core(
     """
     _check_core(value, spatial_shapes, sampling_locations, attention_weights, dims=2)
     shapes = tuple((int(h), int(w)) for h, w in spatial_shapes.tolist())
-    return _DeformableAttentionCore.apply(value, shapes, sampling_locations, attention_weights)
+    return _core(value, shapes, sampling_locations, attention_weights)
 
 
 def deformable_attention_core_3d(
@@ -427,7 +504,7 @@ def deformable_attention_core_3d(
     """
     _check_core(value, spatial_shapes, sampling_locations, attention_weights, dims=3)
     shapes = tuple((int(x), int(y), int(z)) for x, y, z in spatial_shapes.tolist())
-    return _DeformableAttentionCore.apply(value, shapes, sampling_locations, attention_weights)
+    return _core(value, shapes, sampling_locations, attention_weights)
 
 
 # ----------------------------------------------------------------------------------------
