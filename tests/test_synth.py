@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from voxformer_edu import geometry, kitti, synth
+from voxformer_edu.data import SemanticKittiSSC
+from voxformer_edu.model import OFFSETS_T
 from voxformer_edu.synth.labels import voxel_labels
 
 CFG = synth.SynthConfig.tiny()
@@ -94,6 +96,23 @@ def test_labelled_only_writes_the_labelled_frames_of_a_full_sequence(tmp_path):
     assert set(part) < set(full)
     assert all(part[name] == full[name] for name in part)
     assert "voxels/000005.label" in part and "image_3/000004.png" not in part
+
+
+def test_temporal_adds_the_earlier_left_images_of_a_full_sequence(tmp_path):
+    synth.generate(tmp_path, 1, 11, seed=4, first_sequence=3, config=CFG, progress=False, labelled_only=True,
+                   temporal_offsets=OFFSETS_T[1:])
+    seq = kitti.sequence_dir(tmp_path, 3)
+    # labelled 0, 5, 10; earlier images at -12, -9, -6, -3 from them, inside the sequence: 1, 2, 4, 7
+    assert kitti.frame_files(seq / "image_2", ".png") == [0, 1, 2, 4, 5, 7, 10]
+    assert kitti.frame_files(seq / "image_3", ".png") == kitti.frame_files(seq / "voxels", ".label") == [0, 5, 10]
+    scene = synth.make_scene(4, 3, 11, CFG)
+    for frame in (2, 7):  # the bytes of a full sequence's image_2
+        kitti.write_image(tmp_path / "full.png", synth.render_frame(scene, frame, CFG)[0])
+        assert (seq / "image_2" / f"{frame:06d}.png").read_bytes() == (tmp_path / "full.png").read_bytes()
+    frames = SemanticKittiSSC(tmp_path, [3], OFFSETS_T, depth_dir=None)
+    assert frames[2]["frames"].tolist() == [10, 10, 1, 4, 7]  # -12 falls before the start: the current frame
+    with pytest.raises(ValueError, match="temporal_offsets add VoxFormer-T's earlier images to a labelled_only"):
+        synth.generate(tmp_path / "x", 1, 11, seed=4, config=CFG, progress=False, temporal_offsets=OFFSETS_T[1:])
 
 
 def test_ground_truth_sanity(dataset):

@@ -35,9 +35,11 @@ def _check_device(value: str | None) -> None:
 
 def _synth(args) -> int:
     from voxformer_edu import synth
+    from voxformer_edu.model import OFFSETS_T
 
     synth.generate(args.out, args.sequences, args.frames, args.seed, first_sequence=args.first, stereo=not args.no_stereo,
-                   labelled_only=args.labelled_only, overwrite=args.overwrite)
+                   labelled_only=args.labelled_only, overwrite=args.overwrite,
+                   temporal_offsets=OFFSETS_T[1:] if args.temporal else ())
     print(f"wrote {args.sequences} sequence(s) under {Path(args.out) / 'sequences'}")
     return 0
 
@@ -136,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-stereo", action="store_true", help="skip the stereo depth maps (depth/NNNNNN.npy)")
     p.add_argument("--labelled-only", action="store_true",
                    help="render only the labelled frames (enough for stage 1 and VoxFormer-S, not for -T)")
+    p.add_argument("--temporal", action="store_true",
+                   help="with --labelled-only: also the left images VoxFormer-T reads (12, 9, 6, 3 frames before "
+                        "each labelled one)")
     p.add_argument("--overwrite", action="store_true", help="replace sequences that exist in OUT (else an error)")
     p.set_defaults(func=_synth)
 

@@ -14,7 +14,7 @@ from voxformer_edu.synth.materials import SurfacePoints, fbm, material_albedo, m
 from voxformer_edu.synth.primitives import cast_rays, pinhole_rects, surface_at
 from voxformer_edu.synth.scene import Scene
 
-__all__ = ["sky_radiance", "render_frame"]
+__all__ = ["sky_radiance", "render_frame", "render_left"]
 
 # KITTI's sequences were driven in bright sunshine: sunlit walls near saturation, deep
 # shadows, a sky that is white at the horizon and blue overhead.
@@ -360,17 +360,33 @@ def render_frame(scene: Scene, frame: int, config: SynthConfig | None = None):
         depth: float32 array of shape (H, W) giving the true depth along camera 2's optical
             axis in metres (the third coordinate of P2 [X; 1]), 0 where only sky is seen.
     """
-    cfg = config or SynthConfig()
+    return _render(scene, frame, config or SynthConfig(), right=True)
+
+
+def render_left(scene: Scene, frame: int, config: SynthConfig | None = None):
+    """Camera 2's image of one frame alone, the same bytes as `render_frame`'s `left` in about
+    half the time: the earlier frames that VoxFormer-T reads need nothing else.
+
+    Returns:
+        uint8 array of shape (H, W, 3) giving camera 2's RGB image (image_2).
+    """
+    return _render(scene, frame, config or SynthConfig(), right=False)[0]
+
+
+def _render(scene: Scene, frame: int, cfg: SynthConfig, right: bool):
+    """`render_frame`'s (left, right, depth); without `right`, right is None."""
     if not 0 <= frame < len(scene.lidar_poses):
         raise ValueError(f"render_frame: frame {frame} outside 0..{len(scene.lidar_poses) - 1}")
     primitives = scene.primitives(frame)
     shadow_maps = (_ShadowMap(scene, frame, "sun", scene.sun, cfg.shadow_texel, cfg.shadow_range),
                    _ShadowMap(scene, frame, "sky", (0.0, 0.0, 1.0), 0.25, cfg.shadow_range))
     left_radiance, depth = _render_camera(scene, primitives, frame, "P2", cfg, shadow_maps)
-    right_radiance, _ = _render_camera(scene, primitives, frame, "P3", cfg, shadow_maps)
     rng_left, rng_right = (np.random.default_rng(s) for s in
                            np.random.SeedSequence([scene.seed, scene.sequence_id, 1, frame]).spawn(2))
-    jitter = 1 + 0.005 * np.sin(0.7 * frame + scene.sequence_id)
     left = _sensor(left_radiance, 1.0, scene.look["exposure"], rng_left, cfg)
+    if not right:
+        return left, None, depth
+    right_radiance, _ = _render_camera(scene, primitives, frame, "P3", cfg, shadow_maps)
+    jitter = 1 + 0.005 * np.sin(0.7 * frame + scene.sequence_id)
     right = _sensor(right_radiance, scene.gain * jitter, scene.look["exposure"], rng_right, cfg)
     return left, right, depth

@@ -14,7 +14,7 @@ from voxformer_edu import files, kitti
 from voxformer_edu.depth import stereo_depth
 from voxformer_edu.synth.config import FRAME_DT, SynthConfig
 from voxformer_edu.synth.labels import ground_truth
-from voxformer_edu.synth.render import render_frame
+from voxformer_edu.synth.render import render_frame, render_left
 from voxformer_edu.synth.scene import make_scene
 
 __all__ = ["generate_sequence", "generate"]
@@ -22,7 +22,7 @@ __all__ = ["generate_sequence", "generate"]
 
 def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, config: SynthConfig | None = None,
                       progress: bool = True, stereo: bool = False, labelled_only: bool = False,
-                      overwrite: bool = False) -> Path:
+                      overwrite: bool = False, temporal_offsets: tuple[int, ...] = ()) -> Path:
     """Render one sequence into OUT/sequences/XX in SemanticKITTI's layout.
 
     The sequence is rendered into a hidden folder beside XX (locked against a second
@@ -47,17 +47,24 @@ def generate_sequence(out_root, sequence_id: int, n_frames: int, seed: int, conf
         labelled_only: render only the labelled frames (every 5th), the same bytes as in a
             full sequence: enough for stage 1 and VoxFormer-S, not for VoxFormer-T.
         overwrite: replace an existing OUT/sequences/XX (else it is an error).
+        temporal_offsets: with `labelled_only`, also camera 2's image (image_2 alone, the
+            same bytes as in a full sequence) of the frames at these offsets from every
+            labelled frame: the earlier images VoxFormer-T reads (`model.OFFSETS_T`).
 
     Returns:
         Path of the sequence folder.
     """
     _check_sequence_ids([sequence_id])
+    if temporal_offsets and not labelled_only:
+        raise ValueError("generate_sequence: temporal_offsets add VoxFormer-T's earlier images to a labelled_only "
+                         "sequence (a full sequence has them all)")
     final = kitti.sequence_dir(out_root, int(sequence_id))
     with files.FolderLock(final.parent, "dataset's sequences folder", name=f".{final.name}.lock"):
         _refuse_existing(final, overwrite)
         partial = final.with_name(f".{final.name}.partial-{os.getpid()}-{secrets.token_hex(4)}")
         try:
-            _render_sequence(partial, sequence_id, n_frames, seed, config, progress, stereo, labelled_only)
+            _render_sequence(partial, sequence_id, n_frames, seed, config, progress, stereo, labelled_only,
+                             temporal_offsets)
             if final.exists():  # overwrite: the old sequence goes as a whole, after the new one is complete
                 old = final.with_name(f".{final.name}.old-{os.getpid()}-{secrets.token_hex(4)}")
                 final.rename(old)
@@ -84,7 +91,7 @@ def _refuse_existing(seq_dir: Path, overwrite: bool) -> None:
 
 
 def _render_sequence(seq_dir: Path, sequence_id: int, n_frames: int, seed: int, config, progress: bool,
-                     stereo: bool, labelled_only: bool) -> None:
+                     stereo: bool, labelled_only: bool, temporal_offsets: tuple[int, ...] = ()) -> None:
     """Write the files of `generate_sequence` into `seq_dir`."""
     cfg = config or SynthConfig()
     calib = kitti.sequence_00_calibration()
@@ -93,9 +100,15 @@ def _render_sequence(seq_dir: Path, sequence_id: int, n_frames: int, seed: int, 
     kitti.write_poses(seq_dir / "poses.txt", scene.camera_poses())
     times = "".join(f"{FRAME_DT * f:.6e}\n" for f in range(n_frames))
     (seq_dir / "times.txt").write_text(times)
-    rendered = range(0, n_frames, kitti.LABELLED_EVERY if labelled_only else 1)
-    for frame in tqdm(rendered, desc=f"sequence {int(sequence_id):02d}", disable=not progress, unit="frame"):
+    labelled = range(0, n_frames, kitti.LABELLED_EVERY)
+    rendered = labelled if labelled_only else range(n_frames)
+    earlier = {f + o for f in labelled for o in temporal_offsets if 0 <= f + o < n_frames} - set(labelled)
+    for frame in tqdm(sorted({*rendered, *earlier}), desc=f"sequence {int(sequence_id):02d}", disable=not progress,
+                      unit="frame"):
         name = kitti.frame_name(frame)
+        if frame in earlier:  # an earlier image of VoxFormer-T's, nothing else
+            kitti.write_image(seq_dir / "image_2" / f"{name}.png", render_left(scene, frame, cfg))
+            continue
         left, right, depth = render_frame(scene, frame, cfg)
         kitti.write_image(seq_dir / "image_2" / f"{name}.png", left)
         kitti.write_image(seq_dir / "image_3" / f"{name}.png", right)
@@ -112,7 +125,8 @@ def _render_sequence(seq_dir: Path, sequence_id: int, n_frames: int, seed: int, 
 
 def generate(out_root, n_sequences: int, n_frames: int, seed: int, first_sequence: int = 0,
              config: SynthConfig | None = None, progress: bool = True, stereo: bool = False,
-             labelled_only: bool = False, overwrite: bool = False) -> list[Path]:
+             labelled_only: bool = False, overwrite: bool = False,
+             temporal_offsets: tuple[int, ...] = ()) -> list[Path]:
     """Render sequences first_sequence .. first_sequence + n_sequences - 1 (see
     `generate_sequence`); each is seeded from (seed, its id), so any subset can be
     regenerated alone and comes out bit for bit the same.
@@ -130,5 +144,6 @@ def generate(out_root, n_sequences: int, n_frames: int, seed: int, first_sequenc
     for i in ids:
         _refuse_existing(kitti.sequence_dir(out_root, i), overwrite)
     files.check_writable(Path(out_root) / "sequences", "dataset")
-    return [generate_sequence(out_root, i, n_frames, seed, config, progress, stereo, labelled_only, overwrite)
+    return [generate_sequence(out_root, i, n_frames, seed, config, progress, stereo, labelled_only, overwrite,
+                              temporal_offsets)
             for i in ids]
