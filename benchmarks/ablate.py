@@ -8,10 +8,11 @@ sequences, and timed per training step.
     python benchmarks/ablate.py --dataset data_samples --train-sequences 00 --val-sequences 00 \
         --preset tiny --steps 2 --repeats 1 --runs /tmp/ablations --results /tmp/ablations.json  # a try-out
 
-Each (variant, seed) trains into RUNS/VARIANT/seed_S, one thread: resumed from its
-checkpoint.pt when one is there (a stopped run continues bit for bit), scored when its model.pt
-is there, skipped when its result.json is. A run's result.json holds its scores per range
-(fractions in [0, 1]), the median time of one training step and the peak memory it adds,
+Each (variant, seed) trains into RUNS/VARIANT/seed_S, one thread, with the attention core that
+VOXFORMER_EDU_KERNEL picks (recorded in the result): resumed from its checkpoint.pt when one is
+there (a stopped run continues bit for bit), scored when its model.pt is there, skipped when
+its result.json is. A run's result.json holds its scores per range (fractions in [0, 1]), the
+median time of one training step, the peak memory of the process and what a step adds to it,
 measured in a fresh process on frame 0 of the bundled sample (`bench_step.step_cost`). At the
 end every result under RUNS is gathered into results/ablations.json, with the command, commit,
 machine and the paper's rows. Two invocations with disjoint seeds or variants run side by side.
@@ -37,7 +38,7 @@ import torch
 
 from measure import in_child, machine
 
-from voxformer_edu import evaluation, files, kitti, metrics, pipeline, train
+from voxformer_edu import attention_core, evaluation, files, kitti, metrics, pipeline, train
 
 REPO = Path(__file__).resolve().parent.parent
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", *(f"{i:02d}" for i in range(10, 44)))  # the 400 labelled frames
@@ -156,7 +157,8 @@ def run_one(name: str, seed: int, args) -> Path:
         if "error" in cost:
             raise SystemExit(f"{name}: timing the step {cost['error']}")
         entry.update(step_seconds=round(cost["step"], 3), peak_memory_mib=round(cost["peak"], 1),
-                     step_memory_mib=round(cost["added"], 1), steps=cfg.steps, preset=cfg.preset)
+                     step_memory_mib=round(cost["added"], 1), steps=cfg.steps, preset=cfg.preset,
+                     kernel=attention_core.kernel())
     files.atomic_write(result, lambda tmp: Path(tmp).write_text(json.dumps(entry, indent=1) + "\n"))
     return result
 

@@ -1,20 +1,22 @@
 """One VoxFormer-S training step per CPU-sized preset, the budget of the retrained models.
 
-    python benchmarks/bench_step.py [--threads 1] [--repeats 5] [--presets tiny small]
+    python benchmarks/bench_step.py [--threads 1] [--repeats 5] [--presets tiny small] [--kernels torch compiled]
 
 A step is what the trainer does per batch of one: the forward pass on frame 0 of the bundled
 sample (its image, the committed stage-1 network's M_out, the 1:2 target), the release's
 loss (`losses.ssc_loss`), backward, gradient clipping at 35 and one AdamW step, the model in
 train mode (dropout on). Each preset runs in a fresh child process: two warm-up steps, then
 the median of `--repeats` steps; the forward pass alone is timed the same way. Memory is the
-child's peak resident set during the timed steps (VmHWM, reset just before them). Prints a
-Markdown table for the README.
+child's peak resident set during the timed steps (VmHWM, reset just before them). Every
+preset runs with each implementation of the attention core (`--kernels`: the PyTorch path
+and the compiled kernel, VOXFORMER_EDU_KERNEL). Prints a Markdown table for the README.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -22,7 +24,7 @@ import torch
 
 from measure import in_child, machine, peak_mb, reset_peak
 
-from voxformer_edu import checkpoint, geometry, losses, pipeline, train
+from voxformer_edu import attention_core, checkpoint, geometry, losses, pipeline, train
 from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.model import VoxFormer, VoxFormerConfig
 from voxformer_edu.resources import checkpoint_path, sample_root
@@ -92,24 +94,32 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--presets", nargs="+", default=["tiny", "small"])
+    parser.add_argument("--kernels", nargs="+", default=list(attention_core.KERNELS), choices=attention_core.KERNELS)
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.child:  # a fresh process per preset: no memory reused from an earlier one
+    if args.child:  # a fresh process per preset and kernel: no memory reused from an earlier one
         torch.set_num_threads(args.threads)
-        print(json.dumps(step_cost("voxformer-s", getattr(VoxFormerConfig, args.child)(), args.repeats)))
+        preset, os.environ["VOXFORMER_EDU_KERNEL"] = args.child.split(",")
+        if os.environ["VOXFORMER_EDU_KERNEL"] == "compiled" and attention_core.compiled_kernel() is None:
+            raise SystemExit("the compiled kernel cannot be built here")
+        print(json.dumps(step_cost("voxformer-s", getattr(VoxFormerConfig, preset)(), args.repeats)))
         return
     print(f"Machine: {machine()}\n")
     print(f"One VoxFormer-S training step (forward, ssc_loss, backward, clip, AdamW), batch 1, frame 0 of the sample, "
           f"{args.threads} thread(s); median of {args.repeats} after 2 warm-up steps.\n")
-    print("| preset | query grid | queries | parameters | step | forward (no grad) | peak memory |")
-    print("|---|---|---|---|---|---|---|")
+    print("| preset | query grid | queries | parameters | attention core | step | forward (no grad) | peak memory |")
+    print("|---|---|---|---|---|---|---|---|")
     for preset in args.presets:
-        r = in_child(__file__, "--child", preset, "--threads", str(args.threads), "--repeats", str(args.repeats))
-        if "error" in r:
-            raise SystemExit(f"{preset}: {r['error']}")
-        queries = getattr(VoxFormerConfig, preset)().queries
-        print(f"| {preset} | {' x '.join(map(str, queries.shape))} | {queries.n_voxels:,} | {r['parameters']:,} | {r['step']:.2f} s | {r['forward']:.2f} s "
-              f"| {r['peak']:.0f} MiB |")
+        for kernel in args.kernels:
+            r = in_child(__file__, "--child", f"{preset},{kernel}", "--threads", str(args.threads),
+                         "--repeats", str(args.repeats))
+            queries = getattr(VoxFormerConfig, preset)().queries
+            row = (f"| {preset} | {' x '.join(map(str, queries.shape))} | {queries.n_voxels:,} | "
+                   f"{r.get('parameters', 0):,} | {kernel} | ")
+            if "error" in r:
+                print(row + f"{r['error']} | – | – |")
+                continue
+            print(row + f"{r['step']:.2f} s | {r['forward']:.2f} s | {r['peak']:.0f} MiB |", flush=True)
 
 
 if __name__ == "__main__":
