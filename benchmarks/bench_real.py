@@ -29,7 +29,8 @@ from voxformer_edu import depth, kitti, lidar, pipeline, resources
 
 REPO = Path(__file__).resolve().parent.parent
 BIN_EDGES = (0, 10, 20, 30, 40, 50, 60)  # metres of true depth
-MODELS = (("VoxFormer-S", "voxformer_s_tiny"), ("LMSCNet*", "lmscnet_paper"))
+MODELS = (("VoxFormer-S tiny", "voxformer_s_tiny"), ("VoxFormer-S small", "voxformer_s_small"),
+          ("LMSCNet*", "lmscnet_paper"))
 
 
 def real_frames(root: Path) -> list[int]:

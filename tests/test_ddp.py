@@ -152,8 +152,9 @@ def test_ddp_stage2_resumes_exactly_with_replicas_in_sync(tmp_path):
     run = torchrun([str(script), str(SAMPLE), str(STAGE1), str(tmp_path)])
     assert run.returncode == 0, run.stderr[-3000:]
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1)]
-    full = torch.load(tmp_path / "full" / "model.pt", weights_only=True)
-    resumed = torch.load(tmp_path / "part" / "model.pt", weights_only=True)
+    # checkpoint.pt: the float32 weights of the last step (model.pt keeps the query table in float16)
+    full = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)
     # both ranks hold the same weights, which rank 0 saved
     for name, tensor in full["model"].items():
         assert torch.equal(ranks[0]["full"][name], tensor) and torch.equal(ranks[1]["full"][name], tensor), name
@@ -167,7 +168,7 @@ def test_ddp_stage2_resumes_exactly_with_replicas_in_sync(tmp_path):
     # rank 0 scored frame 0, rank 1 frame 5: their summed counts are one process scoring both
     val = [h["val"] for h in full["history"] if "val" in h]
     assert len(val) == 1
-    model = pipeline.load_model(tmp_path / "full" / "model.pt")
+    model = pipeline.load_model(tmp_path / "full" / "checkpoint.pt")
     frames = pipeline.Stage2Frames(SAMPLE, ["00"], stage1=pipeline.load_model(STAGE1), progress=False)
     direct = evaluation.evaluate_ssc(model, frames)
     for r, scores in val[0].items():
