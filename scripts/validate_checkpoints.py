@@ -1,4 +1,4 @@
-"""Score the committed tiny checkpoints on the validation sequences; write the results to
+"""Score the committed checkpoints on the validation sequences; write the results to
 checkpoints/validation.json (which tests/test_checkpoints.py reproduces) and print the
 README's tables.
 
@@ -9,8 +9,9 @@ The validation sequences are generated, not committed (about 4 s a labelled fram
 
 Rows: the raw-depth baseline (M_in, the voxelized stereo depth, as a prediction without
 semantics; on the benchmark grid and pooled to 1:2), stage 1's M_out (completion only: on its
-1:2 grid, upsampled to the benchmark grid, and first pooled to VoxFormer-S's query grid),
-LMSCNet* (the stage-1 network with a 20-class head on M_in) and VoxFormer-S; every score on
+1:2 grid, upsampled to the benchmark grid, and first pooled to the tiny VoxFormer-S's 0.8 m
+query grid), LMSCNet* (the stage-1 network with a 20-class head on M_in), VoxFormer-S tiny
+(0.8 m queries) and VoxFormer-S small (the paper's 0.4 m queries); every score on
 the benchmark grid 256 x 256 x 32 except the two at 1:2.
 """
 
@@ -32,14 +33,16 @@ CHECKPOINTS = {
     "stage1": "checkpoints/stage1_tiny/model.pt",
     "lmscnet": "checkpoints/lmscnet_paper/model.pt",
     "voxformer_s": "checkpoints/voxformer_s_tiny/model.pt",
+    "voxformer_s_small": "checkpoints/voxformer_s_small/model.pt",
 }
+VOXFORMERS = ("voxformer_s", "voxformer_s_small")
 VALIDATION = {"seed": 2, "sequences": ["08", "09"], "frames": 50}  # `voxformer-edu synth` arguments
 
 
 def validate(dataset, sequences) -> dict:
     """`metrics.results_to_json` dicts on the sequences: "m_in" (256 x 256 x 32), "m_in_1_2" and
     "m_out" (stage 1's grid, 128 x 128 x 16), "m_out_full" and "m_out_query_grid" (256 x 256 x
-    32, see `m_out_on_benchmark_grid`), "lmscnet" and "voxformer_s"."""
+    32, see `m_out_on_benchmark_grid`), "lmscnet" and the VoxFormer-S models of `VOXFORMERS`."""
     stage1 = pipeline.load_model(ROOT / CHECKPOINTS["stage1"], kind="occupancy")
     frames = pipeline.Stage1Frames(dataset, sequences, progress=False, full_target=True)
     occupancy = evaluation.evaluate_stage1(stage1, frames)
@@ -47,8 +50,9 @@ def validate(dataset, sequences) -> dict:
     query_grid = pipeline.load_model(ROOT / CHECKPOINTS["voxformer_s"], kind="voxformer-s").config.query_grid
     results["m_out_full"], results["m_out_query_grid"] = m_out_on_benchmark_grid(stage1, frames, query_grid)
     results["lmscnet"] = evaluation.evaluate_checkpoint(ROOT / CHECKPOINTS["lmscnet"], dataset, sequences, device="cpu")
-    results["voxformer_s"] = evaluation.evaluate_checkpoint(ROOT / CHECKPOINTS["voxformer_s"], dataset, sequences,
-                                                            stage1_checkpoint=ROOT / CHECKPOINTS["stage1"], device="cpu")
+    for name in VOXFORMERS:
+        results[name] = evaluation.evaluate_checkpoint(ROOT / CHECKPOINTS[name], dataset, sequences,
+                                                       stage1_checkpoint=ROOT / CHECKPOINTS["stage1"], device="cpu")
     return {name: metrics.results_to_json(r) for name, r in results.items()}
 
 
@@ -71,8 +75,9 @@ def tables(results: dict) -> str:
     names = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at 1:2 (no semantics)",
              "m_out": "stage 1 M_out (1:2, no semantics)",
              "m_out_full": "stage 1 M_out upsampled to 1:1 (no semantics)",
-             "m_out_query_grid": "M_out pooled to VoxFormer's 0.8 m queries, on 1:1",
-             "lmscnet": "LMSCNet* (Θ_occ + 20-class head on M_in)", "voxformer_s": "VoxFormer-S (tiny)"}
+             "m_out_query_grid": "M_out pooled to the tiny VoxFormer-S's 0.8 m queries, on 1:1",
+             "lmscnet": "LMSCNet* (Θ_occ + 20-class head on M_in)", "voxformer_s": "VoxFormer-S tiny (0.8 m queries)",
+             "voxformer_s_small": "VoxFormer-S small (0.4 m queries)"}
     ranges = ("12.8", "25.6", "51.2")
     lines = ["| model | " + " | ".join(f"IoU {r} m" for r in ranges) + " | " + " | ".join(f"mIoU {r} m" for r in ranges) + " |",
              "|---" * 7 + "|"]
@@ -84,9 +89,10 @@ def tables(results: dict) -> str:
         paper = metrics.PAPER_TABLE1[method]
         lines.append(f"| paper: {method} (SemanticKITTI val) | " + " | ".join(f"{paper[float(r)]['iou']:.2f}" for r in ranges)
                      + " | " + " | ".join(f"{paper[float(r)]['miou']:.2f}" for r in ranges) + " |")
-    lines += ["", "| class (51.2 m) | LMSCNet* | VoxFormer-S | paper LMSCNet* | paper VoxFormer-S |", "|---|---|---|---|---|"]
+    lines += ["", "| class (51.2 m) | LMSCNet* | VoxFormer-S tiny | VoxFormer-S small | paper LMSCNet* "
+              "| paper VoxFormer-S |", "|---|---|---|---|---|---|"]
     for c in range(1, len(CLASS_NAMES)):
-        ours = [100 * results[k]["ranges"]["51.2"]["iou_per_class"][c] for k in ("lmscnet", "voxformer_s")]
+        ours = [100 * results[k]["ranges"]["51.2"]["iou_per_class"][c] for k in ("lmscnet", *VOXFORMERS)]
         paper = [metrics.PAPER_TABLE1[m][51.2]["iou_per_class"][c - 1] for m in ("LMSCNet*", "VoxFormer-S")]
         lines.append(f"| {CLASS_NAMES[c]} | " + " | ".join(f"{v:.2f}" for v in ours + paper) + " |")
     return "\n".join(lines)

@@ -57,5 +57,6 @@ def real_root() -> Path:
 
 
 def checkpoint_path(name: str) -> Path:
-    """`checkpoints/NAME/model.pt` of a committed model: "stage1_tiny", "voxformer_s_tiny", "lmscnet_paper"."""
+    """`checkpoints/NAME/model.pt` of a committed model: "stage1_tiny", "voxformer_s_tiny", "voxformer_s_small",
+    "lmscnet_paper"."""
     return home() / "checkpoints" / name / "model.pt"
