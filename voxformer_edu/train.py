@@ -84,8 +84,9 @@ from voxformer_edu.model import VoxFormerConfig
 from voxformer_edu.model import check_config as check_voxformer_config
 from voxformer_edu.pipeline import Stage1Frames, Stage2Frames, camera_of, load_model
 
-__all__ = ["TrainConfig", "CLASS_WEIGHTS", "ConfigError", "check_config", "configured_model", "canonical_config", "recorded_config",
-           "lr_at", "EpochSampler", "stage2_class_weights", "make_optimizer", "TrainingDiverged", "train"]
+__all__ = ["TrainConfig", "CLASS_WEIGHTS", "ConfigError", "check_config", "configured_model", "canonical_config",
+           "recorded_config", "lr_at", "EpochSampler", "stage2_class_weights", "make_optimizer", "TrainingDiverged",
+           "train"]
 
 CLASS_WEIGHTS = ("semantickitti", "dataset")  # the sources of Eq. 6's class weights
 
