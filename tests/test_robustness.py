@@ -3,6 +3,7 @@ silent wrong result, a silent overwrite or a traceback, made in tmp_path, and wh
 command line does with it now: the exit code, no traceback, one line naming the file or
 the option."""
 
+import contextlib
 import os
 import pickle
 import subprocess
@@ -287,26 +288,27 @@ def test_train_out_that_is_a_file_is_found_before_the_data(tmp_path, capsys):
             names=["out/run", "cannot write"])
 
 
+@contextlib.contextmanager
+def read_only_folder(path: Path):
+    """`path` created read-only for the block, writable again afterwards (so tmp_path can be removed)."""
+    path.mkdir()
+    path.chmod(0o500)
+    try:
+        yield path
+    finally:
+        path.chmod(0o700)
+
+
 @as_root
 def test_train_read_only_out_is_found_before_the_data(tmp_path, capsys):
-    out = tmp_path / "run"
-    out.mkdir()
-    out.chmod(0o500)
-    try:
+    with read_only_folder(tmp_path / "run") as out:
         refused(capsys, *train_args(tmp_path / "no-dataset", out, "--steps", "1"), names=[out, "cannot write"])
-    finally:
-        out.chmod(0o700)
 
 
 @as_root
 def test_demo_read_only_out_is_found_before_the_compute(tmp_path, capsys):
-    out = tmp_path / "figures"
-    out.mkdir()
-    out.chmod(0o500)
-    try:
+    with read_only_folder(tmp_path / "figures") as out:
         refused(capsys, "demo", "--out", out, names=[out, "cannot write"])
-    finally:
-        out.chmod(0o700)
 
 
 def test_demo_out_that_is_a_file_is_found_before_the_compute(tmp_path, capsys):
