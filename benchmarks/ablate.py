@@ -78,6 +78,7 @@ VARIANTS = {
 PAPER = {
     "table4": {"dense": {"iou": 34.6, "miou": 10.1, "memory_gb": 18.5},
                "random_10": {"iou": 24.6, "miou": 3.8, "memory_gb": 14.4},
+               "random_20": {"iou": 33.5, "miou": 8.9, "memory_gb": 14.9},
                "random_50": {"iou": 33.9, "miou": 9.5, "memory_gb": 16.3},
                "occupancy": {"iou": 44.0, "miou": 12.4, "memory_gb": 14.6}},
     "table8": {"ours": {"iou": 44.02, "miou": 12.35},
@@ -88,6 +89,50 @@ PAPER = {
     "table1": {name: {r: {k: metrics.PAPER_TABLE1[name][float(r)][k] for k in ("iou", "miou")} for r in RANGES}
                for name in ("LMSCNet*", "VoxFormer-S", "VoxFormer-T")},
 }
+
+
+# Each variant's rows of the paper (table, row), for the README's table. The paper's occupancy
+# proposals take 10-20 % of the voxels: its random rows at 10 % and 20 % bracket them.
+PAPER_ROWS = {"voxformer_s": [("table8", "ours")], "m_in_proposals": [("table8", "without_depth_correction")],
+              "random_proposals": [("table4", "random_10"), ("table4", "random_20")],
+              "dense_queries": [("table4", "dense")], "no_cross_attention": [("table8", "without_cross_attention")],
+              "no_self_attention": [("table8", "without_self_attention")]}
+
+
+def paper_row(name: str) -> str:
+    """The paper's IoU / mIoU at 51.2 m for a variant (and its training memory in Table 4), or "–"."""
+    rows = []
+    for table, row in PAPER_ROWS.get(name, []):
+        p = PAPER[table][row]
+        memory = f", {p['memory_gb']} GB" if "memory_gb" in p else ""
+        rows.append(f"{p['iou']:.2f} / {p['miou']:.2f}{memory} (Table {table[5:]}: {row.replace('_', ' ')})")
+    if name in ("voxformer_t", "lmscnet"):
+        p = PAPER["table1"]["VoxFormer-T" if name == "voxformer_t" else "LMSCNet*"]["51.2"]
+        rows.append(f"{p['iou']:.2f} / {p['miou']:.2f} (Table 1)")
+    return "; ".join(rows) or "–"
+
+
+def table(payload: dict) -> str:
+    """Markdown: per variant the mean ± half the spread over seeds of IoU and mIoU per range (%),
+    the step time and peak memory, beside the paper's row."""
+    ranges = " | ".join(f"IoU {r}" for r in RANGES) + " | " + " | ".join(f"mIoU {r}" for r in RANGES)
+    lines = [f"| variant | seeds | {ranges} | step (s) | peak (MiB) | paper IoU / mIoU 51.2 m |", "|---" * 11 + "|"]
+    for name, variant in payload["variants"].items():
+        runs = variant["runs"]
+
+        def cell(key, r):
+            v = [run["ranges"][r][key] for run in runs]
+            if None in v:
+                return "–"
+            v = [100 * x for x in v]
+            return f"{sum(v) / len(v):.2f} ± {(max(v) - min(v)) / 2:.2f}"
+
+        step = [run["step_seconds"] for run in runs]
+        peak = [run["peak_memory_mib"] for run in runs]
+        cost = "– | –" if None in step else f"{sum(step) / len(step):.2f} | {sum(peak) / len(peak):.0f}"
+        scores = " | ".join(cell(k, r) for k in ("iou", "miou") for r in RANGES)
+        lines.append(f"| {name} | {', '.join(str(run['seed']) for run in runs)} | {scores} | {cost} | {paper_row(name)} |")
+    return "\n".join(lines)
 
 
 def preset(v: Variant, args) -> str:
@@ -219,6 +264,7 @@ def main(argv: list[str] | None = None) -> None:
     payload = collect(args)
     files.atomic_write(args.results, lambda tmp: Path(tmp).write_text(json.dumps(payload, indent=1) + "\n"))
     done = ", ".join(f"{name} ({len(v['runs'])} runs)" for name, v in payload["variants"].items())
+    print(table(payload))
     print(f"wrote {args.results}: {done}")
 
 
