@@ -4,7 +4,7 @@ README's tables.
 
 The validation sequences are generated, not committed (about 4 s a labelled frame)::
 
-    voxformer-edu synth --out data/synth --sequences 2 --frames 50 --seed 2 --first 8
+    voxformer-edu synth --out data/synth --sequences 2 --frames 50 --seed 2 --first 8 --labelled-only --temporal
     python scripts/validate_checkpoints.py --dataset data/synth
 
 Rows: the raw-depth baseline (M_in, the voxelized stereo depth, as a prediction without
@@ -34,9 +34,11 @@ CHECKPOINTS = {
     "lmscnet": "checkpoints/lmscnet_paper/model.pt",
     "voxformer_s": "checkpoints/voxformer_s_tiny/model.pt",
     "voxformer_s_small": "checkpoints/voxformer_s_small/model.pt",
+    "voxformer_s_small_seed1": "checkpoints/voxformer_s_small_seed1/model.pt",
+    "voxformer_t_small": "checkpoints/voxformer_t_small/model.pt",
 }
-VOXFORMERS = ("voxformer_s", "voxformer_s_small")
-VALIDATION = {"seed": 2, "sequences": ["08", "09"], "frames": 50}  # `voxformer-edu synth` arguments
+VOXFORMERS = ("voxformer_s", "voxformer_s_small", "voxformer_s_small_seed1", "voxformer_t_small")
+VALIDATION = {"seed": 2, "sequences": ["08", "09"], "frames": 50, "temporal": True}  # `voxformer-edu synth` arguments
 
 
 def validate(dataset, sequences) -> dict:
@@ -77,7 +79,9 @@ def tables(results: dict) -> str:
              "m_out_full": "stage 1 M_out upsampled to 1:1 (no semantics)",
              "m_out_query_grid": "M_out pooled to the tiny VoxFormer-S's 0.8 m queries, on 1:1",
              "lmscnet": "LMSCNet* (Θ_occ + 20-class head on M_in)", "voxformer_s": "VoxFormer-S tiny (0.8 m queries)",
-             "voxformer_s_small": "VoxFormer-S small (0.4 m queries)"}
+             "voxformer_s_small": "VoxFormer-S small (0.4 m queries), seed 0",
+             "voxformer_s_small_seed1": "VoxFormer-S small, seed 1",
+             "voxformer_t_small": "VoxFormer-T small (0.4 m queries, 5 images), seed 0"}
     ranges = ("12.8", "25.6", "51.2")
     lines = ["| model | " + " | ".join(f"IoU {r} m" for r in ranges) + " | " + " | ".join(f"mIoU {r} m" for r in ranges) + " |",
              "|---" * 7 + "|"]
@@ -85,15 +89,15 @@ def tables(results: dict) -> str:
         row = results[key]["ranges"]
         miou = ["–"] * 3 if key.startswith("m_") else [f"{100 * row[r]['miou']:.2f}" for r in ranges]
         lines.append(f"| {name} | " + " | ".join(f"{100 * row[r]['iou']:.2f}" for r in ranges) + " | " + " | ".join(miou) + " |")
-    for method in ("LMSCNet*", "VoxFormer-S"):
+    for method in ("LMSCNet*", "VoxFormer-S", "VoxFormer-T"):
         paper = metrics.PAPER_TABLE1[method]
         lines.append(f"| paper: {method} (SemanticKITTI val) | " + " | ".join(f"{paper[float(r)]['iou']:.2f}" for r in ranges)
                      + " | " + " | ".join(f"{paper[float(r)]['miou']:.2f}" for r in ranges) + " |")
-    lines += ["", "| class (51.2 m) | LMSCNet* | VoxFormer-S tiny | VoxFormer-S small | paper LMSCNet* "
-              "| paper VoxFormer-S |", "|---|---|---|---|---|---|"]
+    lines += ["", "| class (51.2 m) | LMSCNet* | VoxFormer-S tiny | VoxFormer-S small (seed 0) | VoxFormer-S small "
+              "(seed 1) | VoxFormer-T small | paper LMSCNet* | paper VoxFormer-S | paper VoxFormer-T |", "|---" * 9 + "|"]
     for c in range(1, len(CLASS_NAMES)):
         ours = [100 * results[k]["ranges"]["51.2"]["iou_per_class"][c] for k in ("lmscnet", *VOXFORMERS)]
-        paper = [metrics.PAPER_TABLE1[m][51.2]["iou_per_class"][c - 1] for m in ("LMSCNet*", "VoxFormer-S")]
+        paper = [metrics.PAPER_TABLE1[m][51.2]["iou_per_class"][c - 1] for m in ("LMSCNet*", "VoxFormer-S", "VoxFormer-T")]
         lines.append(f"| {CLASS_NAMES[c]} | " + " | ".join(f"{v:.2f}" for v in ours + paper) + " |")
     return "\n".join(lines)
 

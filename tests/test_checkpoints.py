@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from voxformer_edu import checkpoint, synth
+from voxformer_edu.model import OFFSETS_T
 
 ROOT = Path(__file__).resolve().parent.parent
 COMMITTED = json.loads((ROOT / "checkpoints" / "validation.json").read_text())
@@ -23,13 +24,15 @@ def _script():
 
 @pytest.fixture(scope="module")
 def validation_root(tmp_path_factory):
-    """The validation sequences, labelled frames only (all that stage 1 and VoxFormer-S read)."""
+    """The validation sequences, labelled frames only (all that stage 1 and VoxFormer-S read),
+    with camera 2's earlier images that VoxFormer-T reads."""
     spec = COMMITTED["validation"]
     first = int(spec["sequences"][0])
     assert [f"{first + i:02d}" for i in range(len(spec["sequences"]))] == spec["sequences"]
     root = tmp_path_factory.mktemp("validation")
     synth.generate(root, len(spec["sequences"]), spec["frames"], spec["seed"], first_sequence=first,
-                   progress=False, stereo=True, labelled_only=True)
+                   progress=False, stereo=True, labelled_only=True,
+                   temporal_offsets=OFFSETS_T[1:] if spec.get("temporal") else ())
     return root
 
 
@@ -40,7 +43,8 @@ def test_committed_checkpoints_load_with_weights_only():
         assert not model.training and state["kind"] == checkpoint.kind_of(model.config), name
     kinds = {name: torch.load(ROOT / path, weights_only=True)["kind"] for name, path in COMMITTED["checkpoints"].items()}
     assert kinds == {"stage1": "occupancy", "lmscnet": "lmscnet", "voxformer_s": "voxformer-s",
-                     "voxformer_s_small": "voxformer-s"}
+                     "voxformer_s_small": "voxformer-s", "voxformer_s_small_seed1": "voxformer-s",
+                     "voxformer_t_small": "voxformer-t"}
 
 
 def test_validation_numbers_reproduce(validation_root):
