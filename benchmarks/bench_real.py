@@ -30,7 +30,8 @@ from voxformer_edu import depth, kitti, lidar, pipeline, resources
 REPO = Path(__file__).resolve().parent.parent
 BIN_EDGES = (0, 10, 20, 30, 40, 50, 60)  # metres of true depth
 MODELS = (("VoxFormer-S tiny", "voxformer_s_tiny"), ("VoxFormer-S small", "voxformer_s_small"),
-          ("LMSCNet*", "lmscnet_paper"))
+          ("VoxFormer-S small, seed 1", "voxformer_s_small_seed1"), ("LMSCNet*", "lmscnet_paper"))
+# VoxFormer-T is left out: the real frames have no earlier images (frames 0 and 5 of the sequence)
 
 
 def real_frames(root: Path) -> list[int]:
