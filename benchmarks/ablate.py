@@ -11,11 +11,13 @@ sequences, and timed per training step.
 Each (variant, seed) trains into RUNS/VARIANT/seed_S, one thread, with the attention core that
 VOXFORMER_EDU_KERNEL picks (recorded in the result): resumed from its checkpoint.pt when one is
 there (a stopped run continues bit for bit), scored when its model.pt is there, skipped when
-its result.json is. A run's result.json holds its scores per range (fractions in [0, 1]), the
-median time of one training step, the peak memory of the process and what a step adds to it,
-measured in a fresh process on frame 0 of the bundled sample (`bench_step.step_cost`). At the
-end every result under RUNS is gathered into results/ablations.json, with the command, commit,
-machine and the paper's rows. Two invocations with disjoint seeds or variants run side by side.
+its result.json is. A run's result.json holds the command and commit that made it, its scores
+per range (fractions in [0, 1]), the median time of one training step, the peak memory of the
+process and what a step adds to it, measured in a fresh process on frame 0 of the bundled
+sample (`bench_step.step_cost`; beside another run, the time is that of a shared machine). At
+the end every result under RUNS is gathered into results/ablations.json, with the runs'
+commands and commits, the machine and the paper's rows. Two invocations with disjoint seeds or
+variants run side by side.
 
 The variants (`VARIANTS`): the reference VoxFormer-S small; without depth correction (raw-depth
 M_in pooled to 0.4 m as the proposals); random proposals (as many voxels as M_out proposes,
@@ -184,7 +186,7 @@ def run_one(name: str, seed: int, args) -> Path:
     result = run / "result.json"
     if result.exists():
         return result
-    entry = {"seed": seed}
+    entry = {"seed": seed, "command": args.command, "commit": commit()}
     if v.model is None:
         entry.update(ranges=raw_depth_scores(args), step_seconds=None, peak_memory_mib=None, train_seconds=None)
     else:
@@ -218,6 +220,15 @@ def m_in_proposals(args) -> None:
         done.write_text("written by benchmarks/ablate.py\n")
 
 
+def commit() -> str | None:
+    """The repository's HEAD, or None outside a git checkout."""
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def collect(args) -> dict:
     """Every result.json under RUNS in the schema of results/ablations.json."""
     variants = {}
@@ -227,13 +238,10 @@ def collect(args) -> dict:
         if runs:
             variants[name] = {"description": v.description, "model": v.model, "model_options": v.options,
                               "proposals": v.proposals, "runs": runs}
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                                check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = None
-    return {"command": " ".join(["python", "benchmarks/ablate.py", *sys.argv[1:]]), "commit": commit,
-            "machine": machine(), "threads": 1, "train_sequences": list(args.train_sequences),
+    made_by = sorted({(run.get("command"), run.get("commit")) for v in variants.values() for run in v["runs"]},
+                     key=str)
+    return {"command": args.command, "commit": commit(),
+            "runs_made_by": [{"command": c, "commit": h} for c, h in made_by], "machine": machine(), "threads": 1, "train_sequences": list(args.train_sequences),
             "val_sequences": list(args.val_sequences), "paper": PAPER, "variants": variants}
 
 
@@ -253,6 +261,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--collect", action="store_true", help="only gather the finished runs into --results")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    args.command = " ".join(["python", "benchmarks/ablate.py", *(sys.argv[1:] if argv is None else argv)])
     torch.set_num_threads(1)
     if args.child:  # a fresh process per timing: no memory reused from the training
         print(json.dumps(step_cost(args.child, args.preset, args.repeats)))

@@ -1,8 +1,10 @@
 """benchmarks/ablate.py on the bundled sample: variants train, score and time into the
-schema of results/ablations.json, and a finished run is not trained again."""
+schema of results/ablations.json, a finished run is not trained again, and notebook 08 states what
+the committed results show."""
 
 import importlib.util
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -53,6 +55,8 @@ def test_variants_train_score_and_time_into_the_schema(tmp_path):
     payload = json.loads(results.read_text())
     check_schema(payload, ablate)
     assert set(payload["variants"]) == {"m_in_proposals", "no_self_attention", "m_in"}
+    assert payload["runs_made_by"] == [{"command": " ".join(["python", "benchmarks/ablate.py", *argv]),
+                                        "commit": payload["commit"]}]  # every run says what made it
     assert payload["paper"]["table8"]["without_depth_correction"] == {"iou": 36.95, "miou": 11.36}
     # what each variant trained: the option in the model's config, the raw-depth proposals from M_in
     no_self = pipeline.load_model(runs / "no_self_attention" / "seed_3" / "model.pt")
@@ -74,3 +78,88 @@ def test_unknown_variants_are_refused(capsys):
     with pytest.raises(SystemExit):
         _ablate().main(["--variants", "no_depth"])
     assert "invalid choice: 'no_depth'" in capsys.readouterr().err
+
+
+# The claims of notebook 08, decided here again from the file, independently of the notebook's code:
+# "holds" when every seed of A is above every seed of B, "does not hold" when A's mean is not above
+# B's, "within the seed spread" otherwise; a claim of several comparisons takes the worst of them.
+VERDICTS = ("holds", "does not hold", "within the seed spread", "not measured yet")
+
+
+def _runs(payload, name, key, rng="51.2"):
+    if name not in payload["variants"]:
+        return None
+    runs = payload["variants"][name]["runs"]
+    return [run["ranges"][rng][key] if key in ("iou", "miou") else run[key] for run in runs]
+
+
+def _beats(a, b):
+    if a is None or b is None:
+        return "not measured yet"
+    if sum(a) / len(a) <= sum(b) / len(b):
+        return "does not hold"
+    return "holds" if min(a) > max(b) else "within the seed spread"
+
+
+def _worst(verdicts):
+    return next((v for v in ("not measured yet", "does not hold", "within the seed spread") if v in verdicts), "holds")
+
+
+def expected_claims(payload) -> dict:
+    r = lambda name, key, rng="51.2": _runs(payload, name, key, rng)  # noqa: E731
+    both = lambda a, b: _worst([_beats(r(a, k), r(b, k)) for k in ("iou", "miou")])  # noqa: E731
+    ranges = ("12.8", "25.6", "51.2")
+    dense = [_beats(r("dense_queries", k), r("voxformer_s", k)) for k in ("iou", "miou")]
+    memory = _beats(r("dense_queries", "peak_memory_mib"), r("voxformer_s", "peak_memory_mib"))
+    match = ("not measured yet" if "not measured yet" in (*dense, memory)
+             else "holds" if "holds" not in dense and memory == "holds" else "does not hold")
+    claims = {
+        "Depth correction helps": both("voxformer_s", "m_in_proposals"),
+        "Occupancy proposals beat random ones at the same count": both("voxformer_s", "random_proposals"),
+        "Occupancy proposals match dense queries at lower memory": match,
+        "Cross-attention helps": both("voxformer_s", "no_cross_attention"),
+        "Self-attention helps": _beats(r("voxformer_s", "miou"), r("no_self_attention", "miou")),
+        "VoxFormer-T beats VoxFormer-S": _worst([_beats(r("voxformer_t", "miou", g), r("voxformer_s", "miou", g))
+                                                 for g in ranges]),
+        "VoxFormer-S beats LMSCNet* in mIoU at every range": _worst(
+            [_beats(r("voxformer_s", "miou", g), r("lmscnet", "miou", g)) for g in ranges]),
+    }
+    if "voxformer_s" in payload["variants"] and "lmscnet" in payload["variants"]:
+        margin = [sum(r("voxformer_s", "miou", g)) / len(r("voxformer_s", "miou", g))
+                  - sum(r("lmscnet", "miou", g)) / len(r("lmscnet", "miou", g)) for g in ranges]
+        widest = "holds" if margin[0] == max(margin) else "does not hold"
+    else:
+        widest = "not measured yet"
+    claims["VoxFormer-S's mIoU margin over LMSCNet* is widest at 12.8 m"] = widest
+    return claims
+
+
+def stated_claims(notebook: Path) -> dict:
+    """The verdicts that notebook 08's closing text states: lines `- **CLAIM:** VERDICT...`."""
+    cells = json.loads(notebook.read_text())["cells"]
+    text = "".join(cells[-1]["source"]) if cells[-1]["cell_type"] == "markdown" else ""
+    pattern = re.compile(r"^- \*\*(.+?):\*\* (" + "|".join(VERDICTS) + r")\b", re.M)
+    return {claim.replace("\\*", "*"): verdict for claim, verdict in pattern.findall(text)}  # Markdown's \\* is a *
+
+
+def test_the_committed_results_and_notebook_08_agree():
+    payload = json.loads((ROOT / "results" / "ablations.json").read_text())
+    ablate = _ablate()
+    check_schema(payload, ablate)
+    assert payload["paper"] == json.loads(json.dumps(ablate.PAPER))  # the paper's rows as the script has them
+    # every stated verdict is what the numbers give, and every claim is stated
+    assert stated_claims(ROOT / "notebooks" / "08_paper_claims.ipynb") == expected_claims(payload)
+
+
+def test_claims_are_decided_from_every_seed():
+    run = lambda iou, miou: {"ranges": {g: {"iou": iou, "miou": miou} for g in ("12.8", "25.6", "51.2")},  # noqa: E731
+                             "peak_memory_mib": 100.0}
+    payload = {"variants": {"voxformer_s": {"runs": [run(0.40, 0.12), run(0.42, 0.13)]},
+                            "m_in_proposals": {"runs": [run(0.30, 0.10), run(0.32, 0.11)]},  # below every seed
+                            "no_cross_attention": {"runs": [run(0.35, 0.125), run(0.36, 0.10)]},  # overlaps in mIoU
+                            "no_self_attention": {"runs": [run(0.50, 0.14), run(0.52, 0.15)]}}}  # above
+    claims = expected_claims(payload)
+    assert claims["Depth correction helps"] == "holds"
+    assert claims["Cross-attention helps"] == "within the seed spread"
+    assert claims["Self-attention helps"] == "does not hold"
+    assert claims["VoxFormer-T beats VoxFormer-S"] == "not measured yet"

@@ -1,5 +1,6 @@
 """A wheel install works away from the repository: the package carries the bundled sample,
-the real frame and the committed checkpoints, and `voxformer-edu demo` runs from another folder."""
+the real frame, the committed checkpoints and the ablation results, and `voxformer-edu demo`
+runs from another folder."""
 
 import os
 import subprocess
@@ -22,6 +23,7 @@ def test_wheel_runs_the_demo_from_another_folder(tmp_path):
     where = subprocess.run([sys.executable, "-c", "import voxformer_edu.resources as r; print(r.home())"], env=env,
                            cwd=work, capture_output=True, text=True, check=True)
     assert Path(where.stdout.strip()) == site / "voxformer_edu"  # the installed copy, not the repository
+    assert (site / "voxformer_edu" / "results" / "ablations.json").is_file()  # what notebook 08 reads
     run = subprocess.run([sys.executable, "-m", "voxformer_edu", "demo", "--out", "out"], env=env, cwd=work,
                          capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]
