@@ -119,20 +119,17 @@ def table(payload: dict) -> str:
     the step time and peak memory, beside the paper's row."""
     ranges = " | ".join(f"IoU {r}" for r in RANGES) + " | " + " | ".join(f"mIoU {r}" for r in RANGES)
     lines = [f"| variant | seeds | {ranges} | step (s) | peak (MiB) | paper IoU / mIoU 51.2 m |", "|---" * 11 + "|"]
+    mean = lambda v: sum(v) / len(v)  # noqa: E731
     for name, variant in payload["variants"].items():
         runs = variant["runs"]
-
-        def cell(key, r):
-            v = [run["ranges"][r][key] for run in runs]
-            if None in v:
-                return "–"
-            v = [100 * x for x in v]
-            return f"{sum(v) / len(v):.2f} ± {(max(v) - min(v)) / 2:.2f}"
-
-        step = [run["step_seconds"] for run in runs]
-        peak = [run["peak_memory_mib"] for run in runs]
-        cost = "– | –" if None in step else f"{sum(step) / len(step):.2f} | {sum(peak) / len(peak):.0f}"
-        scores = " | ".join(cell(k, r) for k in ("iou", "miou") for r in RANGES)
+        scores = []
+        for key in ("iou", "miou"):
+            for r in RANGES:
+                v = [run["ranges"][r][key] for run in runs]
+                scores.append("–" if None in v else f"{100 * mean(v):.2f} ± {50 * (max(v) - min(v)):.2f}")
+        step, peak = [run["step_seconds"] for run in runs], [run["peak_memory_mib"] for run in runs]
+        cost = "– | –" if None in step else f"{mean(step):.2f} | {mean(peak):.0f}"
+        scores = " | ".join(scores)
         lines.append(f"| {name} | {', '.join(str(run['seed']) for run in runs)} | {scores} | {cost} | {paper_row(name)} |")
     return "\n".join(lines)
 
@@ -240,8 +237,8 @@ def collect(args) -> dict:
                               "proposals": v.proposals, "runs": runs}
     made_by = sorted({(run.get("command"), run.get("commit")) for v in variants.values() for run in v["runs"]},
                      key=str)
-    return {"command": args.command, "commit": commit(),
-            "runs_made_by": [{"command": c, "commit": h} for c, h in made_by], "machine": machine(), "threads": 1, "train_sequences": list(args.train_sequences),
+    return {"command": args.command, "commit": commit(), "runs_made_by": [{"command": c, "commit": h} for c, h in made_by],
+            "machine": machine(), "threads": 1, "train_sequences": list(args.train_sequences),
             "val_sequences": list(args.val_sequences), "paper": PAPER, "variants": variants}
 
 

@@ -93,10 +93,14 @@ def _runs(payload, name, key, rng="51.2"):
     return [run["ranges"][rng][key] if key in ("iou", "miou") else run[key] for run in runs]
 
 
+def _mean(values):
+    return sum(values) / len(values)
+
+
 def _beats(a, b):
     if a is None or b is None:
         return "not measured yet"
-    if sum(a) / len(a) <= sum(b) / len(b):
+    if _mean(a) <= _mean(b):
         return "does not hold"
     return "holds" if min(a) > max(b) else "within the seed spread"
 
@@ -125,8 +129,7 @@ def expected_claims(payload) -> dict:
             [_beats(r("voxformer_s", "miou", g), r("lmscnet", "miou", g)) for g in ranges]),
     }
     if "voxformer_s" in payload["variants"] and "lmscnet" in payload["variants"]:
-        margin = [sum(r("voxformer_s", "miou", g)) / len(r("voxformer_s", "miou", g))
-                  - sum(r("lmscnet", "miou", g)) / len(r("lmscnet", "miou", g)) for g in ranges]
+        margin = [_mean(r("voxformer_s", "miou", g)) - _mean(r("lmscnet", "miou", g)) for g in ranges]
         widest = "holds" if margin[0] == max(margin) else "does not hold"
     else:
         widest = "not measured yet"

@@ -57,6 +57,6 @@ def real_root() -> Path:
 
 
 def checkpoint_path(name: str) -> Path:
-    """`checkpoints/NAME/model.pt` of a committed model: "stage1_tiny", "voxformer_s_tiny", "voxformer_s_small",
-    "lmscnet_paper"."""
+    """`checkpoints/NAME/model.pt` of a committed model, NAME a folder of `checkpoints/` (e.g. "stage1_tiny",
+    "voxformer_s_small", "lmscnet_paper"; docs/research.md lists them all)."""
     return home() / "checkpoints" / name / "model.pt"
