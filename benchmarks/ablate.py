@@ -5,6 +5,7 @@ sequences, and timed per training step.
     python benchmarks/ablate.py --dataset data/synth --stage1-checkpoint checkpoints/stage1_tiny/model.pt \\
         --seeds 0 1 [--variants voxformer_s no_self_attention ...] [--steps 400] [--runs runs/ablations]
     python benchmarks/ablate.py --collect [--runs runs/ablations]      # gather what is done
+    python benchmarks/ablate.py --retime [--variants ...]      # time the finished runs' steps again, alone
     python benchmarks/ablate.py --dataset data_samples --train-sequences 00 --val-sequences 00 \
         --preset tiny --steps 2 --repeats 1 --runs /tmp/ablations --results /tmp/ablations.json  # a try-out
 
@@ -14,7 +15,8 @@ there (a stopped run continues bit for bit), scored when its model.pt is there, 
 its result.json is. A run's result.json holds the command and commit that made it, its scores
 per range (fractions in [0, 1]), the median time of one training step, the peak memory of the
 process and what a step adds to it, measured in a fresh process on frame 0 of the bundled
-sample (`bench_step.step_cost`; beside another run, the time is that of a shared machine). At
+sample (`bench_step.step_cost`; beside another run, the time is that of a shared machine:
+`--retime` measures it again, alone on the machine, once all runs are done). At
 the end every result under RUNS is gathered into results/ablations.json, with the runs'
 commands and commits, the machine and the paper's rows. Two invocations with disjoint seeds or
 variants run side by side.
@@ -207,6 +209,26 @@ def run_one(name: str, seed: int, args) -> Path:
     return result
 
 
+def retime(name: str, args) -> None:
+    """Times the variant's training step again in a fresh process and writes it into every finished
+    run of it (the timed step is seeded, so it is the same for every seed), with the command that did."""
+    paths = sorted((Path(args.runs) / name).glob("seed_*/result.json"))
+    entries = [json.loads(p.read_text()) for p in paths]
+    if not entries or VARIANTS[name].model is None:
+        return
+    kernels = {entry["kernel"] for entry in entries} | {attention_core.kernel()}
+    if len(kernels) > 1:
+        raise SystemExit(f"{name}: its runs were timed with the {sorted(kernels)} attention cores; "
+                         "set VOXFORMER_EDU_KERNEL to the one in their result.json")
+    cost = in_child(__file__, "--child", name, "--preset", entries[0]["preset"], "--repeats", str(args.repeats))
+    if "error" in cost:
+        raise SystemExit(f"{name}: timing the step {cost['error']}")
+    for path, entry in zip(paths, entries):
+        entry.update(step_seconds=round(cost["step"], 3), peak_memory_mib=round(cost["peak"], 1),
+                     step_memory_mib=round(cost["added"], 1), retimed_by=args.command)
+        files.atomic_write(path, lambda tmp, e=entry: Path(tmp).write_text(json.dumps(e, indent=1) + "\n"))
+
+
 def m_in_proposals(args) -> None:
     """Raw-depth proposals of the training and validation frames, written once."""
     root = Path(args.runs) / "raw_depth_proposals"
@@ -256,6 +278,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--runs", default="runs/ablations", help="folder of the runs")
     parser.add_argument("--results", default=str(REPO / "results" / "ablations.json"))
     parser.add_argument("--collect", action="store_true", help="only gather the finished runs into --results")
+    parser.add_argument("--retime", action="store_true",
+                        help="time the finished runs' training steps again (alone on the machine), then gather")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     args.command = " ".join(["python", "benchmarks/ablate.py", *(sys.argv[1:] if argv is None else argv)])
@@ -263,7 +287,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.child:  # a fresh process per timing: no memory reused from the training
         print(json.dumps(step_cost(args.child, args.preset, args.repeats)))
         return
-    if not args.collect:
+    if args.retime:
+        for name in args.variants:
+            retime(name, args)
+    elif not args.collect:
         for seed in args.seeds:
             for name in args.variants:
                 print(f"{name}, seed {seed}: {run_one(name, seed, args)}", flush=True)

@@ -72,6 +72,25 @@ def test_variants_train_score_and_time_into_the_schema(tmp_path):
     stamps = {p: p.stat().st_mtime_ns for p in runs.rglob("*") if p.suffix in (".json", ".pt")}
     ablate.main(argv)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    # --retime times the trained variants' steps again into their runs, and trains nothing
+    models = {p: p.stat().st_mtime_ns for p in stamps if p.suffix == ".pt"}
+    ablate.main([*argv, "--retime"])
+    assert {p: p.stat().st_mtime_ns for p in models} == models
+    retimed = {name: json.loads((runs / name / "seed_3" / "result.json").read_text()) for name in payload["variants"]}
+    assert {name for name, run in retimed.items() if "retimed_by" in run} == {"m_in_proposals", "no_self_attention"}
+    assert retimed["no_self_attention"]["retimed_by"] == " ".join(["python", "benchmarks/ablate.py", *argv, "--retime"])
+    check_schema(json.loads(results.read_text()), ablate)
+
+
+def test_retiming_with_another_attention_core_is_refused(tmp_path, monkeypatch):
+    ablate = _ablate()
+    run = tmp_path / "no_self_attention" / "seed_0"
+    run.mkdir(parents=True)
+    (run / "result.json").write_text(json.dumps({"seed": 0, "kernel": "compiled", "preset": "tiny"}))
+    monkeypatch.setenv("VOXFORMER_EDU_KERNEL", "torch")
+    with pytest.raises(SystemExit, match=r"no_self_attention: its runs were timed with the \['compiled', 'torch'\]"):
+        ablate.main(["--retime", "--variants", "no_self_attention", "--runs", str(tmp_path),
+                     "--results", str(tmp_path / "out.json")])
 
 
 def test_unknown_variants_are_refused(capsys):
