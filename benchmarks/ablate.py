@@ -211,7 +211,7 @@ def run_one(name: str, seed: int, args) -> Path:
 
 def retime(name: str, args) -> None:
     """Times the variant's training step again in a fresh process and writes it into every finished
-    run of it (the timed step is seeded, so it is the same for every seed), with the command that did."""
+    run of it (the timed step is seeded, so it is the same for every seed), as "retimed_by" the command."""
     paths = sorted((Path(args.runs) / name).glob("seed_*/result.json"))
     entries = [json.loads(p.read_text()) for p in paths]
     if not entries or VARIANTS[name].model is None:
