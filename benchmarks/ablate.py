@@ -178,6 +178,20 @@ def step_cost(name: str, preset_name: str, repeats: int) -> dict:
     return bench_step.step_cost(v.model, config, repeats, m_in_proposals=v.proposals == "m_in")
 
 
+def write_json(path, obj) -> None:
+    """`obj` as indented JSON at `path`, written whole or not at all."""
+    files.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1) + "\n"))
+
+
+def timed_step(name: str, preset_name: str, args) -> dict:
+    """The result.json keys of a variant's step cost, measured in a fresh process (no memory reused)."""
+    cost = in_child(__file__, "--child", name, "--preset", preset_name, "--repeats", str(args.repeats))
+    if "error" in cost:
+        raise SystemExit(f"{name}: timing the step {cost['error']}")
+    return {"step_seconds": round(cost["step"], 3), "peak_memory_mib": round(cost["peak"], 1),
+            "step_memory_mib": round(cost["added"], 1)}
+
+
 def run_one(name: str, seed: int, args) -> Path:
     """Train, score and time one (variant, seed); returns its result.json."""
     v = VARIANTS[name]
@@ -199,13 +213,9 @@ def run_one(name: str, seed: int, args) -> Path:
             entry["train_seconds"] = None if resume else round(time.perf_counter() - t0, 1)  # a resumed run: unknown
         entry["ranges"] = scores(evaluation.evaluate_checkpoint(run / "model.pt", args.dataset, args.val_sequences,
                                                                 device="cpu"))
-        cost = in_child(__file__, "--child", name, "--preset", cfg.preset, "--repeats", str(args.repeats))
-        if "error" in cost:
-            raise SystemExit(f"{name}: timing the step {cost['error']}")
-        entry.update(step_seconds=round(cost["step"], 3), peak_memory_mib=round(cost["peak"], 1),
-                     step_memory_mib=round(cost["added"], 1), steps=cfg.steps, preset=cfg.preset,
+        entry.update(timed_step(name, cfg.preset, args), steps=cfg.steps, preset=cfg.preset,
                      kernel=attention_core.kernel())
-    files.atomic_write(result, lambda tmp: Path(tmp).write_text(json.dumps(entry, indent=1) + "\n"))
+    write_json(result, entry)
     return result
 
 
@@ -220,13 +230,10 @@ def retime(name: str, args) -> None:
     if len(kernels) > 1:
         raise SystemExit(f"{name}: its runs were timed with the {sorted(kernels)} attention cores; "
                          "set VOXFORMER_EDU_KERNEL to the one in their result.json")
-    cost = in_child(__file__, "--child", name, "--preset", entries[0]["preset"], "--repeats", str(args.repeats))
-    if "error" in cost:
-        raise SystemExit(f"{name}: timing the step {cost['error']}")
+    cost = timed_step(name, entries[0]["preset"], args)
     for path, entry in zip(paths, entries):
-        entry.update(step_seconds=round(cost["step"], 3), peak_memory_mib=round(cost["peak"], 1),
-                     step_memory_mib=round(cost["added"], 1), retimed_by=args.command)
-        files.atomic_write(path, lambda tmp, e=entry: Path(tmp).write_text(json.dumps(e, indent=1) + "\n"))
+        entry.update(cost, retimed_by=args.command)
+        write_json(path, entry)
 
 
 def m_in_proposals(args) -> None:
@@ -295,7 +302,7 @@ def main(argv: list[str] | None = None) -> None:
             for name in args.variants:
                 print(f"{name}, seed {seed}: {run_one(name, seed, args)}", flush=True)
     payload = collect(args)
-    files.atomic_write(args.results, lambda tmp: Path(tmp).write_text(json.dumps(payload, indent=1) + "\n"))
+    write_json(args.results, payload)
     done = ", ".join(f"{name} ({len(v['runs'])} runs)" for name, v in payload["variants"].items())
     print(table(payload))
     print(f"wrote {args.results}: {done}")
