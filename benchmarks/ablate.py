@@ -42,7 +42,7 @@ import torch
 
 from measure import in_child, machine
 
-from voxformer_edu import attention_core, evaluation, files, kitti, metrics, pipeline, train
+from voxformer_edu import attention_core, data, evaluation, export, files, kitti, metrics, pipeline, train
 
 REPO = Path(__file__).resolve().parent.parent
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", *(f"{i:02d}" for i in range(10, 44)))  # the 400 labelled frames
@@ -163,7 +163,7 @@ def scores(results: dict) -> dict:
 
 def raw_depth_scores(args) -> dict:
     """M_in itself against the benchmark target (completion only: mIoU is None)."""
-    frames = pipeline.Stage1Frames(args.dataset, args.val_sequences, progress=False, full_target=True)
+    frames = data.Stage1Frames(args.dataset, args.val_sequences, progress=False, full_target=True)
     stage1 = pipeline.load_model(args.stage1_checkpoint, kind="occupancy")
     result = scores(evaluation.evaluate_stage1(stage1, frames)["m_in_full"])
     return {r: {**s, "miou": None} for r, s in result.items()}
@@ -242,7 +242,7 @@ def m_in_proposals(args) -> None:
     done = root / "complete"
     if not done.exists():
         sequences = sorted({kitti.sequence_name(s) for s in [*args.train_sequences, *args.val_sequences]})
-        pipeline.predict_proposals(None, args.dataset, sequences, root, progress=False)
+        export.predict_proposals(None, args.dataset, sequences, root, progress=False)
         done.write_text("written by benchmarks/ablate.py\n")
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from measure import machine, peak_mb, reset_peak
 
-from voxformer_edu import checkpoint, evaluation, kitti, pipeline, queries, synth
+from voxformer_edu import checkpoint, data, evaluation, kitti, pipeline, queries, synth
 from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet, predict_occupancy
 
 
@@ -64,7 +64,7 @@ def main() -> None:
         ensure_validation(Path(args.dataset), seq, frames=50, seed=2)
     state = checkpoint.load_checkpoint(args.checkpoint)
     model = pipeline.load_model(args.checkpoint, kind="occupancy")
-    frames = pipeline.Stage1Frames(args.dataset, args.sequences, progress=False)
+    frames = data.Stage1Frames(args.dataset, args.sequences, progress=False)
     scores = evaluation.evaluate_stage1(model, frames)
 
     print(f"Machine: {machine()}\n")

@@ -32,7 +32,7 @@ import torch
 
 from measure import in_child, machine, peak_mb, reset_peak
 
-from voxformer_edu import geometry, kitti, losses, model, pipeline, queries
+from voxformer_edu import data, geometry, kitti, losses, model, pipeline, queries
 from voxformer_edu.attention import deformable_attention_core, deformable_attention_core_3d
 from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.geometry import Camera
@@ -99,8 +99,8 @@ def _proposals(strategy: str, ratio: float | None, frame: dict) -> queries.Propo
     if strategy != "occupancy":
         return queries.propose(grid, strategy, ratio, generator=torch.Generator().manual_seed(0))
     # Stage 1 on the frame's stereo depth: the committed Θ_occ applied to M_in.
-    m_out = pipeline.occupancy_of(pipeline.load_model(STAGE1, kind="occupancy"), frame["m_in"])  # (128, 128, 16)
-    return queries.propose(m_out[None])
+    m_out = data.m_out_of(pipeline.load_model(STAGE1, kind="occupancy"), frame["m_in"])  # (128, 128, 16)
+    return queries.propose(torch.from_numpy(m_out)[None])
 
 
 def stage2_cost(strategy: str, ratio: float | None, training: bool) -> dict:

@@ -26,10 +26,10 @@ import torch
 
 from measure import in_child, machine, peak_mb, reset_peak
 
-from voxformer_edu import attention_core, checkpoint, geometry, losses, pipeline, train
+from voxformer_edu import attention_core, checkpoint, data, geometry, losses, pipeline
 from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.backbone import ImageBackbone
-from voxformer_edu.model import VoxFormer, VoxFormerConfig
+from voxformer_edu.model import VoxFormerConfig
 from voxformer_edu.resources import checkpoint_path, sample_root
 
 
@@ -47,25 +47,19 @@ def step_cost(kind: str, config, repeats: int, m_in_proposals: bool = False, cac
     torch.manual_seed(0)
     stage1 = pipeline.load_model(checkpoint_path("stage1_tiny"), kind="occupancy")
     net = checkpoint.build_model(kind, config).train()
-    if isinstance(net, VoxFormer):
-        if cache and net.backbone.trunk.fully_frozen:
-            net.backbone.cache_features()
-        frames = pipeline.Stage2Frames(sample_root(), ["00"], config.frame_offsets, stage1=stage1, progress=False)
-        batch = torch.utils.data.default_collate([frames[0]])
-        camera = pipeline.camera_of(batch)
-        occupancy = batch["m_out"]  # (1, 128, 128, 16)
-        if m_in_proposals:
-            item = SemanticKittiSSC(sample_root(), ["00"], images=False, targets=False)[0]  # frame 0's depth map
-            occupancy = geometry.downsample_occupancy(torch.from_numpy(pipeline.m_in_of(item))[None])  # (1, 128, 128, 16)
+    if cache:
+        net.prepare_training()  # a frozen trunk's feature cache, as the trainer attaches it
+    source = {"stage1": stage1} if "m_out" in net.reads else {}
+    frames = data.frames_for(net, sample_root(), ["00"], keys=(net.target_key,), progress=False, **source)
+    batch = torch.utils.data.default_collate([frames[0]])
+    if m_in_proposals:
+        item = SemanticKittiSSC(sample_root(), ["00"], images=False, targets=False)[0]  # frame 0's depth map
+        batch["m_out"] = geometry.downsample_occupancy(torch.from_numpy(data.m_in_of(item))[None])  # (1, 128, 128, 16)
+    inputs = net.inputs_of(batch)
 
-        def forward():
-            return net(batch["images"], camera, occupancy)  # (1, 20, X, Y, Z)
-    else:
-        batch = torch.utils.data.default_collate([pipeline.Stage1Frames(sample_root(), ["00"], progress=False)[0]])
-
-        def forward():
-            return net(batch["m_in"])  # (1, 20, 128, 128, 16)
-    target = batch[train.target_key(net)]
+    def forward():
+        return net(*inputs)  # (1, 20, X, Y, Z)
+    target = batch[net.target_key]
     weights = losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES)
     params = [p for p in net.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW(params, lr=1e-3, weight_decay=0.01)

@@ -52,7 +52,7 @@ import torch
 from measure import machine
 from torch.utils.data import default_collate
 
-from voxformer_edu import kitti, lidar, pipeline, probes, resources
+from voxformer_edu import data, geometry, kitti, lidar, pipeline, probes, resources
 from voxformer_edu.backbone import normalize_images
 from voxformer_edu.efficientnet import efficientnet_lite0
 from voxformer_edu.grid import BENCHMARK_GRID
@@ -139,7 +139,7 @@ def add_checkpoint_frame(bank: Bank, split: str, name: str, model: VoxFormer, ba
     """One generated frame through one checkpoint: its image cells and sampled voxels of every stage."""
     c = model.config
     # 1. The features of every stage, one forward pass.
-    out = probes.pipeline_features(model, batch["images"], pipeline.camera_of(batch), batch["m_out"])
+    out = probes.pipeline_features(model, batch["images"], geometry.Camera.from_batch(batch), batch["m_out"])
     for stage, label in (("trunk", "trunk"), ("image", "FPN F^2D")):
         bank.add(f"{name} {label}", split, cell_rows(out[stage][0], labelled), cells[labelled], kind="image",
                  channels=out[stage].shape[1], checkpoint=name, stage=stage)
@@ -255,9 +255,10 @@ def main() -> None:
     stage1 = pipeline.load_model(find(args.stage1), "cpu", kind="occupancy")
     models = {}
     for name in args.checkpoints:
-        model = pipeline.load_model(find(name), "cpu")
-        if not isinstance(model, VoxFormer) or model.config.n_frames != 1:
-            raise SystemExit(f"{name}: probe.py reads VoxFormer-S checkpoints (one image per frame)")
+        try:
+            model = pipeline.load_model(find(name), "cpu", kind="voxformer-s")
+        except ValueError as exc:
+            raise SystemExit(f"probe.py reads VoxFormer-S checkpoints (one image per frame): {exc}") from None
         models[Path(name).parent.name if Path(name).is_file() else name] = model
     lite0 = Lite0Trunks(args.seed)
     bank = Bank()
@@ -267,14 +268,14 @@ def main() -> None:
     forward_s = {name: 0.0 for name in models}
     for split, sequence, wanted in [("train", seq, args.train_frames) for seq in args.train_sequence] + \
                                    [("test", seq, args.test_frames) for seq in args.test_sequence]:
-        frames = pipeline.Stage2Frames(args.dataset, [sequence], stage1=stage1, progress=False)
+        frames = data.Stage2Frames(args.dataset, [sequence], stage1=stage1, progress=False)
         chosen = [i for i, (_, f) in enumerate(frames.frames.items) if wanted is None or f in wanted]
         if not chosen:
             raise SystemExit(f"{args.dataset} sequence {sequence}: none of the labelled frames {wanted}")
         for i in chosen:
             batch = default_collate([frames[i]])
             frame = int(batch["frame"][0])
-            cells = probes.cell_labels(batch["target"][0].numpy(), BENCHMARK_GRID, pipeline.camera_of(batch),
+            cells = probes.cell_labels(batch["target"][0].numpy(), BENCHMARK_GRID, geometry.Camera.from_batch(batch),
                                        IMAGE_CROP).reshape(-1)  # (Hf·Wf,)
             labelled = cells != IGNORE
             lite0.add(bank, split, batch["images"][0, 0].numpy(), cells, labelled)

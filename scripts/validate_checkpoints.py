@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from voxformer_edu import evaluation, geometry, metrics, pipeline
+from voxformer_edu import data, evaluation, geometry, metrics, pipeline
 from voxformer_edu.kitti import CLASS_NAMES
 from voxformer_edu.model import upsample_to_benchmark
 from voxformer_edu.occupancy import predict_occupancy
@@ -46,7 +46,7 @@ def validate(dataset, sequences) -> dict:
     "m_out" (stage 1's grid, 128 x 128 x 16), "m_out_full" and "m_out_query_grid" (256 x 256 x
     32, see `m_out_on_benchmark_grid`), "lmscnet" and the VoxFormer-S models of `VOXFORMERS`."""
     stage1 = pipeline.load_model(ROOT / CHECKPOINTS["stage1"], kind="occupancy")
-    frames = pipeline.Stage1Frames(dataset, sequences, progress=False, full_target=True)
+    frames = data.Stage1Frames(dataset, sequences, progress=False, full_target=True)
     occupancy = evaluation.evaluate_stage1(stage1, frames)
     results = {"m_in": occupancy["m_in_full"], "m_in_1_2": occupancy["m_in"], "m_out": occupancy["m_out"]}
     query_grid = pipeline.load_model(ROOT / CHECKPOINTS["voxformer_s"], kind="voxformer-s").config.query_grid

@@ -10,7 +10,7 @@ import torch
 
 from voxformer_edu import checkpoint, kitti
 from voxformer_edu.model import OFFSETS_T, VoxFormerConfig
-from voxformer_edu.occupancy import OccupancyConfig
+from voxformer_edu.occupancy import LMSCNet, LMSCNetConfig, OccupancyConfig, OccupancyNet
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -34,7 +34,8 @@ def test_configs_round_trip_as_plain_dicts(kind, preset):
 
 
 def test_the_table_of_models():
-    assert checkpoint.model_config("lmscnet", "paper") == OccupancyConfig(**{**asdict(OccupancyConfig.paper()), "classes": 20})
+    lmscnet = checkpoint.model_config("lmscnet", "paper")
+    assert type(lmscnet) is LMSCNetConfig and asdict(lmscnet) == {**asdict(OccupancyConfig.paper()), "classes": 20}
     assert checkpoint.model_config("voxformer-t", "tiny").frame_offsets == OFFSETS_T
     assert checkpoint.model_config("voxformer-s", "paper") == VoxFormerConfig.paper()
     assert checkpoint.model_config("voxformer-t", "small") == VoxFormerConfig.small(temporal=True)
@@ -46,6 +47,25 @@ def test_the_table_of_models():
         checkpoint.model_config("voxformer", "tiny")
     with pytest.raises(ValueError, match="the config describes a 'occupancy' model"):
         checkpoint.build_model("lmscnet", OccupancyConfig.tiny())
+    with pytest.raises(ValueError, match="LMSCNetConfig: classes must be 20"):
+        LMSCNet(LMSCNetConfig(classes=2))
+
+
+@pytest.mark.parametrize("kind, network", [("occupancy", OccupancyNet), ("lmscnet", LMSCNet),
+                                           ("voxformer-s", None), ("voxformer-t", None)])
+def test_each_model_says_what_it_reads_and_predicts(kind, network):
+    """The protocol (`protocol.PipelineModel`): the kind a model names is the row that built
+    it, and what it reads and is scored against follow from the paper's Fig. 2."""
+    model = checkpoint.build_model(kind, checkpoint.model_config(kind, "tiny"))
+    assert model.kind == kind and (network is None or type(model) is network)
+    expected_reads = ("m_in",) if network else ("images", "P2", "Tr", "lidar_to_frame", "m_out")
+    assert model.reads == expected_reads
+    assert model.scored_against == ("target_1_2" if kind == "occupancy" else "target")
+    assert model.target_key == "target_1_2"  # every tiny model's logits are at 1:2
+    assert model.class_weighted == (kind != "occupancy")
+    with pytest.raises(ValueError, match="needs 'occupancy', got LMSCNet"):
+        checkpoint.check_kind(checkpoint.build_model("lmscnet", checkpoint.model_config("lmscnet", "tiny")),
+                              "occupancy", "stage 1")
 
 
 def test_unknown_config_fields_are_named():
@@ -137,7 +157,7 @@ def test_foreign_files_get_a_message(tmp_path):
     checkpoint.save_checkpoint(tmp_path / "m.pt", model)
     state = torch.load(tmp_path / "m.pt", weights_only=True)
     torch.save({**state, "kind": "lmscnet"}, tmp_path / "kind.pt")
-    with pytest.raises(ValueError, match="kind.pt: model 'lmscnet': the config describes a 'occupancy' model"):
+    with pytest.raises(ValueError, match="kind.pt: LMSCNetConfig: classes must be 20"):
         checkpoint.load_model(tmp_path / "kind.pt")
     state["model_config"]["encoder_channels"] = (8, 8, 8, 8)
     torch.save(state, tmp_path / "mismatch.pt")

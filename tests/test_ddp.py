@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import checkpoint, evaluation, kitti, losses, pipeline, train
+from voxformer_edu import checkpoint, data, evaluation, kitti, losses, pipeline, train
 
 SAMPLE = Path(__file__).resolve().parent.parent / "data_samples"
 STAGE1 = Path(__file__).resolve().parent.parent / "checkpoints" / "stage1_tiny" / "model.pt"
@@ -110,7 +110,7 @@ def test_ddp_stage1_averages_gradients(root, tmp_path):
     assert state["step"] == 3 and checkpoint["world_size"] == 2 and len(checkpoint["rng"]) == 2
 
     cfg = train.TrainConfig(**state["train_config"])
-    frames = pipeline.Stage1Frames(root, ["00"], progress=False)
+    frames = data.Stage1Frames(root, ["00"], progress=False)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -170,8 +170,8 @@ def test_ddp_stage2_resumes_exactly_with_replicas_in_sync(tmp_path):
     val = [h["val"] for h in full["history"] if "val" in h]
     assert len(val) == 1
     model = pipeline.load_model(tmp_path / "full" / "checkpoint.pt")
-    frames = pipeline.Stage2Frames(SAMPLE, ["00"], stage1=pipeline.load_model(STAGE1), progress=False)
-    direct = evaluation.evaluate_ssc(model, frames)
+    frames = data.Stage2Frames(SAMPLE, ["00"], stage1=pipeline.load_model(STAGE1), progress=False)
+    direct = evaluation.evaluate(model, frames)
     for r, scores in val[0].items():
         for k, v in scores.items():
             assert v == pytest.approx(direct[float(r)][k], abs=1e-4), (r, k)

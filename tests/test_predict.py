@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import cli, evaluation, kitti, metrics, pipeline
+from voxformer_edu import cli, data, evaluation, geometry, kitti, metrics, pipeline
 from voxformer_edu.occupancy import predict_occupancy
 
 SAMPLE = Path(__file__).resolve().parent.parent / "data_samples"
@@ -38,11 +38,11 @@ def test_predict_stage1_writes_m_out(proposals):
     assert [f.name for f in files] == ["000000.bin", "000005.bin"]
     assert all(f.stat().st_size == 128 * 128 * 16 // 8 for f in files)
     net = pipeline.load_model(STAGE1)
-    frames = pipeline.Stage1Frames(SAMPLE, ["00"], progress=False)
+    frames = data.Stage1Frames(SAMPLE, ["00"], progress=False)
     for f, item in zip(files, frames):
         with torch.no_grad():
             m_out = predict_occupancy(net(torch.from_numpy(item["m_in"])[None]))[0].numpy()
-        assert np.array_equal(pipeline.read_proposals(f), m_out) and 0.01 < m_out.mean() < 0.5
+        assert np.array_equal(kitti.read_proposals(f), m_out) and 0.01 < m_out.mean() < 0.5
 
 
 def test_predict_stage2_then_evaluate(proposals, stage2, tmp_path, capsys):
@@ -60,11 +60,11 @@ def test_predict_stage2_then_evaluate(proposals, stage2, tmp_path, capsys):
 
     # the same scores computed here, from the model's predictions in train ids
     model = pipeline.load_model(stage2)
-    frames = pipeline.Stage2Frames(SAMPLE, ["00"], proposals_dir=proposals, progress=False)
+    frames = data.Stage2Frames(SAMPLE, ["00"], proposals_dir=proposals, progress=False)
     direct = metrics.RangeMetrics()
     for i, f in enumerate(files):
         b = torch.utils.data.default_collate([frames[i]])
-        labels = model.predict(b["images"], pipeline.camera_of(b), b["m_out"])[0].numpy()
+        labels = model.predict(b["images"], geometry.Camera.from_batch(b), b["m_out"])[0].numpy()
         assert np.array_equal(kitti.read_label(f), kitti.train_to_raw(labels))  # raw ids on disk
         direct.add_batch(labels, frames[i]["target"])
     assert scored == metrics.results_to_json(direct.compute())
@@ -108,7 +108,7 @@ def test_lmscnet_baseline_predicts_labels_from_depth(tmp_path, capsys):
 
     # the reference: argmax of the 1:2 logits, each voxel repeated over its 2 x 2 x 2 block
     net = pipeline.load_model(checkpoint, kind="lmscnet")
-    frames = pipeline.Stage1Frames(SAMPLE, ["00"], progress=False, full_target=True)
+    frames = data.Stage1Frames(SAMPLE, ["00"], progress=False, full_target=True)
     direct = metrics.RangeMetrics()
     for i in range(len(frames)):
         with torch.no_grad():
@@ -118,9 +118,9 @@ def test_lmscnet_baseline_predicts_labels_from_depth(tmp_path, capsys):
         assert np.array_equal(kitti.read_label(path), kitti.train_to_raw(labels))
         direct.add_batch(labels, frames[i]["target"])
     assert scored == metrics.results_to_json(direct.compute())
-    assert evaluation.evaluate_ssc(net, frames)[51.2]["miou"] == pytest.approx(scored["miou"])
+    assert evaluation.evaluate(net, frames)[51.2]["miou"] == pytest.approx(scored["miou"])
 
     # it gives no M_out
-    with pytest.raises(ValueError, match="predicts classes, not M_out"):
+    with pytest.raises(ValueError, match=r"needs .occupancy., got LMSCNet\*"):
         pipeline.m_out(net, kitti.read_depth(kitti.frame_path(SAMPLE, "00", kitti.DEPTH, 0, ".npy")),
                        kitti.read_calib(kitti.sequence_dir(SAMPLE, "00") / "calib.txt"))

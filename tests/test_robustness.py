@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import checkpoint, cli, demo, distributed, files, kitti, metrics, pipeline, synth, train
+from voxformer_edu import checkpoint, cli, data, demo, distributed, files, kitti, metrics, pipeline, synth, train
 
 ROOT = Path(__file__).resolve().parent.parent
 STAGE1 = ROOT / "checkpoints" / "stage1_tiny" / "model.pt"
@@ -151,7 +151,7 @@ def test_depth_larger_than_any_kitti_image_is_refused_without_an_image(stage1_ro
 def test_depth_cropped_like_the_image_is_read(stage1_sequence, tmp_path):
     seq = stage1_sequence(tmp_path / "data", image=True)
     kitti.write_depth(seq / kitti.DEPTH / "000000.npy", np.full(kitti.IMAGE_CROP, 8.0, np.float32))
-    item = pipeline.SemanticKittiSSC(tmp_path / "data", ["00"], images=False)[0]
+    item = data.SemanticKittiSSC(tmp_path / "data", ["00"], images=False)[0]
     assert item["depth"].shape == kitti.IMAGE_CROP
 
 
@@ -570,7 +570,7 @@ def test_stray_image_name_in_an_unlabelled_split_is_refused(tmp_path):
     for name in ("000000.png", "000005.png", "5.png"):
         kitti.write_image(seq / kitti.IMAGES_LEFT / name, image)
     with pytest.raises(kitti.KittiFormatError, match="5.png"):
-        pipeline.SemanticKittiSSC(tmp_path, ["00"], depth_dir=None, targets=False)
+        data.SemanticKittiSSC(tmp_path, ["00"], depth_dir=None, targets=False)
 
 
 def test_pickled_depth_map_is_a_message(stage1_root, tmp_path, capsys):

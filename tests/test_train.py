@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import checkpoint, evaluation, kitti, pipeline, train
+from voxformer_edu import checkpoint, data, evaluation, kitti, pipeline, train
 
 
 @pytest.fixture(scope="module")
@@ -93,13 +93,13 @@ def test_training_lowers_the_loss(root, tmp_path):
 
 
 def test_evaluate_stage1_scores_m_in_and_m_out(root):
-    frames = pipeline.Stage1Frames(root, ["01"], progress=False)
+    frames = data.Stage1Frames(root, ["01"], progress=False)
     assert len(frames) == 2 and frames[0]["m_in"].shape == (256, 256, 32) and frames[0]["m_in"].any()
     scores = evaluation.evaluate_stage1(fresh_occupancy_net(), frames)
     assert set(scores) == {"m_out", "m_in"} and set(scores["m_in"]) == {12.8, 25.6, 51.2}
     assert 0 < scores["m_in"][51.2]["precision"] <= 1
     # with the full targets, M_in is also scored on the benchmark grid: by hand here
-    full = pipeline.Stage1Frames(root, ["01"], progress=False, full_target=True)
+    full = data.Stage1Frames(root, ["01"], progress=False, full_target=True)
     scores = evaluation.evaluate_stage1(fresh_occupancy_net(), full)
     tp = fp = fn = 0
     for item in full:
@@ -129,6 +129,6 @@ def test_semantic_stage1_trains_with_stage2_loss_and_validates_per_class(root, t
     assert state["model"]["head.classify.weight"].shape[0] == 20 and state["class_weights"].shape == (20,)
     (val,) = [h["val"] for h in state["history"] if "val" in h]
     net = pipeline.load_model(tmp_path / "model.pt", kind="lmscnet")
-    frames = pipeline.Stage1Frames(root, ["01"], progress=False, full_target=True)
-    direct = evaluation.evaluate_ssc(net, frames)
+    frames = data.Stage1Frames(root, ["01"], progress=False, full_target=True)
+    direct = evaluation.evaluate(net, frames)
     assert val["51.2"]["miou"] == pytest.approx(direct[51.2]["miou"]) and direct[51.2]["iou"] > 0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from voxformer_edu import cli, evaluation, kitti, losses, pipeline, train
+from voxformer_edu import cli, data, evaluation, export, kitti, losses, pipeline, train
 from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.model import OFFSETS_T, VoxFormer, VoxFormerConfig
 
@@ -21,7 +21,7 @@ STAGE1 = Path(__file__).resolve().parent.parent / "checkpoints" / "stage1_tiny" 
 def proposals(tmp_path_factory):
     """M_out of the sample's two labelled frames as files, from the committed stage-1 model."""
     root = tmp_path_factory.mktemp("proposals")
-    pipeline.predict_proposals(STAGE1, SAMPLE, ["00"], root, device="cpu", progress=False)
+    export.predict_proposals(STAGE1, SAMPLE, ["00"], root, device="cpu", progress=False)
     return root
 
 
@@ -43,18 +43,18 @@ def test_proposal_files_are_msb_first_packed_bits(tmp_path):
     m = np.zeros((128, 128, 16), bool)
     m[0, 0, 0] = m[127, 127, 15] = m[0, 0, 9] = True  # voxel k = x*128*16 + y*16 + z: 0, 262143, 9
     path = tmp_path / "sequences" / "00" / "proposals" / "000000.bin"
-    pipeline.write_proposals(path, torch.from_numpy(m))
+    kitti.write_proposals(path, torch.from_numpy(m))
     raw = path.read_bytes()
     assert len(raw) == 32768 and raw[0] == 0x80 and raw[1] == 0x40 and raw[-1] == 0x01 and sum(raw) == 0x80 + 0x40 + 1
-    assert np.array_equal(pipeline.read_proposals(path), m)
+    assert np.array_equal(kitti.read_proposals(path), m)
     assert kitti.frame_path(tmp_path, 0, kitti.PROPOSALS, 0, ".bin") == path
     with pytest.raises(ValueError, match=r"000000.bin\): grid has shape \(256, 256, 32\), expected \(128, 128, 16\)"):
-        pipeline.write_proposals(path, np.zeros((256, 256, 32), bool))
+        kitti.write_proposals(path, np.zeros((256, 256, 32), bool))
     path.write_bytes(raw[:100])
     with pytest.raises(kitti.KittiFormatError, match="000000.bin: expected 32768 packed bytes .* 128x128x16 grid"):
-        pipeline.read_proposals(path)
+        kitti.read_proposals(path)
     with pytest.raises(FileNotFoundError, match="000005.bin: proposals file not found"):
-        pipeline.read_proposals(path.with_name("000005.bin"))
+        kitti.read_proposals(path.with_name("000005.bin"))
 
 
 def test_epoch_sampler_shards_the_global_order():
@@ -103,8 +103,8 @@ def test_stage2_checkpoint_rebuilds_the_model(full_run):
         trained = full["model"][name].half().float() if name == "queries.table" else full["model"][name]
         assert torch.equal(tensor, trained), name
     # the validation in the history is the trained (float32) model's own score on the sample
-    frames = pipeline.Stage2Frames(SAMPLE, ["00"], proposals_dir=cfg.proposals_dir, progress=False)
-    direct = evaluation.evaluate_ssc(pipeline.load_model(Path(cfg.out) / "checkpoint.pt"), frames)
+    frames = data.Stage2Frames(SAMPLE, ["00"], proposals_dir=cfg.proposals_dir, progress=False)
+    direct = evaluation.evaluate(pipeline.load_model(Path(cfg.out) / "checkpoint.pt"), frames)
     val = [h["val"] for h in state["history"] if "val" in h][0]
     assert val["51.2"]["miou"] == pytest.approx(direct[51.2]["miou"]) and val["12.8"]["iou"] == pytest.approx(direct[12.8]["iou"])
 
@@ -123,11 +123,11 @@ def test_class_weights_dataset_and_semantickitti(full_run):
 
 
 def test_temporal_from_stage1_on_the_fly(proposals, tmp_path):
-    frames = pipeline.Stage2Frames(SAMPLE, ["00"], OFFSETS_T, stage1=pipeline.load_model(STAGE1), progress=False)
+    frames = data.Stage2Frames(SAMPLE, ["00"], OFFSETS_T, stage1=pipeline.load_model(STAGE1), progress=False)
     item = frames[1]
     assert item["images"].shape == (5, 370, 1220, 3) and item["frames"].tolist() == [5, 5, 5, 5, 2]
     # M_out computed here is the one the proposal files hold
-    assert np.array_equal(item["m_out"], pipeline.read_proposals(kitti.frame_path(proposals, "00", kitti.PROPOSALS, 5, ".bin")))
+    assert np.array_equal(item["m_out"], kitti.read_proposals(kitti.frame_path(proposals, "00", kitti.PROPOSALS, 5, ".bin")))
     cfg = config(tmp_path, None, proposals_dir=None, stage1_checkpoint=str(STAGE1), model="voxformer-t", steps=1,
                  val_sequences=(), class_weights="semantickitti")
     state = train.train(cfg, progress=False, device="cpu")
@@ -139,19 +139,19 @@ def test_temporal_from_stage1_on_the_fly(proposals, tmp_path):
 
 def test_an_ablation_trains_on_raw_depth_proposals_and_scores_with_them(tmp_path):
     root = tmp_path / "m_in"
-    written = pipeline.predict_proposals(None, SAMPLE, ["00"], root, progress=False)  # no stage 1: M_in itself
+    written = export.predict_proposals(None, SAMPLE, ["00"], root, progress=False)  # no stage 1: M_in itself
     assert [p.name for p in written] == ["000000.bin", "000005.bin"]
     item = SemanticKittiSSC(SAMPLE, ["00"], images=False, targets=False)[1]
-    m_in = pipeline.m_in_of(item)  # (256, 256, 32)
+    m_in = data.m_in_of(item)  # (256, 256, 32)
     pooled = m_in.reshape(128, 2, 128, 2, 16, 2).any(axis=(1, 3, 5))  # a 0.4 m voxel is occupied if any of its 8 is
-    assert np.array_equal(pipeline.read_proposals(written[1]), pooled) and pooled.sum() > 0
+    assert np.array_equal(kitti.read_proposals(written[1]), pooled) and pooled.sum() > 0
     cfg = config(tmp_path / "run", root, steps=1, val_sequences=(), model_options={"n_self": 0})
     train.train(cfg, progress=False, device="cpu")
     model = pipeline.load_model(tmp_path / "run" / "model.pt")
     assert model.config == VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "n_self": 0})
     scored = evaluation.evaluate_checkpoint(tmp_path / "run" / "model.pt", SAMPLE, ["00"], device="cpu")  # its proposals
-    frames = pipeline.Stage2Frames(SAMPLE, ["00"], proposals_dir=root, progress=False)
-    assert scored[51.2]["miou"] == pytest.approx(evaluation.evaluate_ssc(model, frames)[51.2]["miou"])
+    frames = data.Stage2Frames(SAMPLE, ["00"], proposals_dir=root, progress=False)
+    assert scored[51.2]["miou"] == pytest.approx(evaluation.evaluate(model, frames)[51.2]["miou"])
     with pytest.raises(ValueError, match="one source of M_out"):
         evaluation.evaluate_checkpoint(tmp_path / "run" / "model.pt", SAMPLE, ["00"], stage1_checkpoint=STAGE1,
                                        proposals_dir=root)

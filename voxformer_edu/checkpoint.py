@@ -2,11 +2,16 @@
 
 The models (`MODELS`, paper §3.3, §3.4 and the LMSCNet* baseline of Table 1):
 
-    kind          network                     reads              predicts
-    occupancy     occupancy.OccupancyNet      M_in               M_out, 2 logits (stage 1, Θ_occ)
-    lmscnet       occupancy.OccupancyNet      M_in               20 classes (LMSCNet*: Θ_occ with a class head)
-    voxformer-s   model.VoxFormer             image + M_out      20 classes (stage 2, one frame)
-    voxformer-t   model.VoxFormer             images + M_out     20 classes (stage 2, current + 4 earlier frames)
+    kind          network                     config                    reads              predicts
+    occupancy     occupancy.OccupancyNet      occupancy.OccupancyConfig M_in               M_out, 2 logits (stage 1, Θ_occ)
+    lmscnet       occupancy.LMSCNet           occupancy.LMSCNetConfig   M_in               20 classes (LMSCNet*)
+    voxformer-s   model.VoxFormer             model.VoxFormerConfig     image + M_out      20 classes (stage 2, one frame)
+    voxformer-t   model.VoxFormer             model.VoxFormerConfig     images + M_out     20 classes (stage 2, current
+                                                                                           + 4 earlier frames)
+
+Each network says what it reads, its loss and its prediction (`protocol.PipelineModel`);
+this table is the one place that knows which network and config a kind names, and
+VoxFormer's two kinds differ in their frames (`VoxFormerConfig.frame_offsets`).
 
 A checkpoint is a dict of tensors and plain values only, so it loads with
 `torch.load(path, weights_only=True)`. It names its model, as nanoGPT's `model_args` do::
@@ -34,15 +39,15 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from voxformer_edu import files, kitti
+from voxformer_edu import files
 from voxformer_edu.distributed import warm_up_mkl
 from voxformer_edu.model import OFFSETS_S, OFFSETS_T, VoxFormer, VoxFormerConfig
-from voxformer_edu.occupancy import OccupancyConfig, OccupancyNet
+from voxformer_edu.occupancy import LMSCNet, LMSCNetConfig, OccupancyConfig, OccupancyNet
 
 __all__ = [
-    "Model", "MODELS", "FORMAT", "model_config", "build_model", "kind_of", "config_to_dict", "config_from_dict",
-    "FLOAT16_WEIGHTS", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "load_model", "portable_path",
-    "resolve_recorded_path",
+    "Model", "MODELS", "SEMANTIC", "FORMAT", "model_config", "build_model", "kind_of", "config_to_dict",
+    "config_from_dict", "FLOAT16_WEIGHTS", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "load_model",
+    "check_kind", "portable_path", "resolve_recorded_path", "m_out_source",
 ]
 
 FORMAT = 2  # the checkpoint layout written here; 1 was the trainer's settings without the model's config
@@ -59,17 +64,20 @@ class Model:
     kind: str  # the name a checkpoint stores
     stage: int  # the pipeline stage it fills: 1 reads M_in alone, 2 reads images and M_out
     semantic: bool  # predicts the 20 classes (scored like the benchmark) rather than occupancy
-    network: type  # the nn.Module class
+    network: type  # the nn.Module class (a `protocol.PipelineModel`)
     config: type  # its config dataclass
+    frame_offsets: tuple[int, ...] | None  # VoxFormer: the frames it reads (`VoxFormerConfig.frame_offsets`)
     description: str
 
 
 MODELS = {m.kind: m for m in (
-    Model("occupancy", 1, False, OccupancyNet, OccupancyConfig, "stage 1, Θ_occ: M_in -> M_out (occupancy)"),
-    Model("lmscnet", 1, True, OccupancyNet, OccupancyConfig, "LMSCNet*: Θ_occ with a 20-class head, M_in -> classes"),
-    Model("voxformer-s", 2, True, VoxFormer, VoxFormerConfig, "VoxFormer-S: current image + M_out -> classes"),
-    Model("voxformer-t", 2, True, VoxFormer, VoxFormerConfig, "VoxFormer-T: current + 4 earlier images + M_out -> classes"),
+    Model("occupancy", 1, False, OccupancyNet, OccupancyConfig, None, "stage 1, Θ_occ: M_in -> M_out (occupancy)"),
+    Model("lmscnet", 1, True, LMSCNet, LMSCNetConfig, None, "LMSCNet*: Θ_occ with a 20-class head, M_in -> classes"),
+    Model("voxformer-s", 2, True, VoxFormer, VoxFormerConfig, OFFSETS_S, "VoxFormer-S: current image + M_out -> classes"),
+    Model("voxformer-t", 2, True, VoxFormer, VoxFormerConfig, OFFSETS_T,
+          "VoxFormer-T: current + 4 earlier images + M_out -> classes"),
 )}
+SEMANTIC = tuple(kind for kind, m in MODELS.items() if m.semantic)  # the kinds scored like the benchmark
 
 
 def _row(kind: str) -> Model:
@@ -90,39 +98,47 @@ def model_config(kind: str, preset: str, pretrained: str | None = None):
     Args:
         kind: a key of `MODELS`.
         preset: the name of a preset classmethod of the model's config class.
-        pretrained: VoxFormer only: local torchvision ResNet-50 weights for the paper preset's backbone.
+        pretrained: VoxFormer's paper preset only: local torchvision ResNet-50 weights for its backbone.
     """
     row = _row(kind)
     make = getattr(row.config, preset, None)
     presets = [n for n, v in vars(row.config).items() if isinstance(v, classmethod)]
+    presets += [n for base in row.config.__mro__[1:] for n, v in vars(base).items()
+                if isinstance(v, classmethod) and n not in presets]
     if make is None or preset not in presets:
         raise ValueError(f"{row.config.__name__} has no preset {preset!r}, expected one of {presets}")
-    if row.network is OccupancyNet:
-        if pretrained is not None:
-            raise ValueError(f"model {kind!r}: pretrained weights are for VoxFormer's ResNet-50")
-        config = make()
-        return replace(config, classes=kitti.N_CLASSES) if row.semantic else config
+    if pretrained is not None and row.frame_offsets is None:
+        raise ValueError(f"model {kind!r}: pretrained weights are for VoxFormer's ResNet-50")
     if pretrained is not None and preset != "paper":
         raise ValueError("pretrained: only the paper preset's ResNet-50 loads torchvision weights")
     config = make(pretrained=pretrained) if pretrained is not None else make()
-    return replace(config, frame_offsets=OFFSETS_T if kind == "voxformer-t" else OFFSETS_S)
+    return config if row.frame_offsets is None else replace(config, frame_offsets=row.frame_offsets)
 
 
 def kind_of(config) -> str:
-    """The kind of model a config builds (the table's rows differ in classes and frames)."""
-    if isinstance(config, OccupancyConfig):
-        return "lmscnet" if config.classes == kitti.N_CLASSES else "occupancy"
-    if isinstance(config, VoxFormerConfig):
-        return "voxformer-s" if config.n_frames == 1 else "voxformer-t"
+    """The kind of model a config builds: the row whose config class it is (and, for
+    VoxFormer, whose frames it reads: one for VoxFormer-S, several for VoxFormer-T)."""
+    for kind, row in MODELS.items():
+        if type(config) is row.config and (row.frame_offsets is None or (config.n_frames > 1) == (len(row.frame_offsets) > 1)):
+            return kind
     raise ValueError(f"not a model config: {type(config).__name__}")
 
 
 def build_model(kind: str, config) -> nn.Module:
     """A freshly initialised model of `kind` from its config (checked against the kind)."""
     row = _row(kind)
-    if not isinstance(config, row.config) or kind_of(config) != kind:
+    if kind_of(config) != kind:
         raise ValueError(f"model {kind!r}: the config describes a {kind_of(config)!r} model")
     return row.network(config)
+
+
+def check_kind(model: nn.Module, kinds, name: str) -> None:
+    """Refuse a model of another kind than `kinds` (a key of `MODELS`, or several) for the
+    argument `name`, with a message that says what it is and what is needed."""
+    wanted = (kinds,) if isinstance(kinds, str) else tuple(kinds)
+    if getattr(model, "kind", None) not in wanted:
+        what = MODELS[model.kind].description if getattr(model, "kind", None) in MODELS else type(model).__name__
+        raise ValueError(f"{name}: needs {' or '.join(repr(k) for k in wanted)}, got {what}")
 
 
 # ----------------------------------------------------------------------------------------
@@ -165,7 +181,7 @@ def save_checkpoint(path, model: nn.Module, compact: bool = False, **state) -> N
 
     Args:
         path: the file to write (its folder is created).
-        model: an `OccupancyNet` or `VoxFormer` (not wrapped in DistributedDataParallel).
+        model: one of `MODELS`' networks (not wrapped in DistributedDataParallel).
         compact: store the weights named in `FLOAT16_WEIGHTS` in float16 (listed under
             "float16" in the file): half the size of a small-preset VoxFormer, for files
             that are read, not resumed (the trainer's model.pt; its checkpoint.pt stays
@@ -186,7 +202,7 @@ def save_checkpoint(path, model: nn.Module, compact: bool = False, **state) -> N
                 raise ValueError(f"{path}: {name} holds values beyond float16's range; save it without compact")
             weights[name] = weights[name].half()
         state = {**state, "float16": halved}
-    payload = {"format": FORMAT, "kind": kind_of(config), "model_config": config_to_dict(config),
+    payload = {"format": FORMAT, "kind": model.kind, "model_config": config_to_dict(config),
                "model": weights, **state}
     files.atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
@@ -301,7 +317,8 @@ def load_model(path, device=None, kind: str | tuple[str, ...] | None = None) -> 
         kind: refuse a checkpoint of another kind (a key of `MODELS`, or several).
 
     Returns:
-        `occupancy.OccupancyNet` (occupancy, lmscnet) or `model.VoxFormer` (voxformer-s/-t).
+        `occupancy.OccupancyNet` (occupancy), `occupancy.LMSCNet` (lmscnet) or `model.VoxFormer`
+        (voxformer-s/-t).
     """
     state = load_checkpoint(path)
     if kind is not None:
@@ -310,3 +327,34 @@ def load_model(path, device=None, kind: str | tuple[str, ...] | None = None) -> 
             raise ValueError(f"{path}: a {state['kind']!r} checkpoint ({MODELS[state['kind']].description}); "
                              f"expected {' or '.join(repr(k) for k in wanted)}")
     return model_from_checkpoint(state, device, str(path))
+
+
+def m_out_source(model: nn.Module, state: dict, path, stage1_checkpoint=None, proposals_dir=None,
+                 device=None) -> dict:
+    """Where the trained `model` of the checkpoint `state` (read from `path`) gets its M_out,
+    as `data.frames_for`'s keywords: {} for a model that reads M_in alone (LMSCNet*);
+    else {"stage1": the occupancy network or None, "proposals_dir": a folder or None} from
+    the ones given, or from what it was trained with (its training config; a relative path
+    there is relative to the checkpoint's folder, `resolve_recorded_path`).
+
+    Raises:
+        ValueError: a source given to a model that reads M_in; both given; neither given nor recorded.
+        FileNotFoundError: the recorded stage-1 checkpoint is not there.
+    """
+    if "m_out" not in model.reads:
+        if stage1_checkpoint is not None or proposals_dir is not None:
+            raise ValueError(f"{path}: the {model.kind} model reads the depth maps, not M_out")
+        return {}
+    if stage1_checkpoint is not None and proposals_dir is not None:
+        raise ValueError(f"{path}: pass one source of M_out, stage1_checkpoint or proposals_dir, not both")
+    if stage1_checkpoint is None and proposals_dir is None:
+        trained = state.get("train_config", {})
+        stage1_checkpoint = resolve_recorded_path(trained.get("stage1_checkpoint"), path)
+        proposals_dir = resolve_recorded_path(trained.get("proposals_dir"), path)
+        if stage1_checkpoint is None and proposals_dir is None:
+            raise ValueError(f"{path}: says nothing of its M_out source; pass the stage-1 checkpoint")
+        if stage1_checkpoint is not None and not stage1_checkpoint.is_file():
+            raise FileNotFoundError(f"{path}: the stage-1 checkpoint it was trained with, {stage1_checkpoint}, "
+                                    "is not there; pass --stage1-checkpoint")
+    stage1 = None if stage1_checkpoint is None else load_model(stage1_checkpoint, device, kind="occupancy")
+    return {"stage1": stage1, "proposals_dir": proposals_dir}

@@ -86,20 +86,20 @@ def _train(args) -> int:
 
 
 def _predict(args) -> int:
-    from voxformer_edu import checkpoint, files, pipeline
+    from voxformer_edu import checkpoint, export, files
 
     kind = checkpoint.load_checkpoint(args.checkpoint)["kind"]
     files.check_writable(args.out, "predictions")  # before any compute
-    if kind == "occupancy":
+    if not MODELS[kind].semantic:  # stage 1 writes M_out, the proposals
         if args.stage1_checkpoint or args.proposals:
             raise ValueError(f"{args.checkpoint}: an occupancy network writes the proposals itself; "
                              "--stage1-checkpoint and --proposals are for VoxFormer")
-        written = pipeline.predict_proposals(args.checkpoint, args.dataset, args.sequences, args.out,
-                                             depth_dir=args.depth_dir, device=args.device)
+        written = export.predict_proposals(args.checkpoint, args.dataset, args.sequences, args.out,
+                                           depth_dir=args.depth_dir, device=args.device)
     else:
-        written = pipeline.predict_labels(args.checkpoint, args.dataset, args.sequences, args.out,
-                                          stage1_checkpoint=args.stage1_checkpoint, proposals_dir=args.proposals,
-                                          depth_dir=args.depth_dir, device=args.device)
+        written = export.predict_labels(args.checkpoint, args.dataset, args.sequences, args.out,
+                                        stage1_checkpoint=args.stage1_checkpoint, proposals_dir=args.proposals,
+                                        depth_dir=args.depth_dir, device=args.device)
     folders = sorted({str(p.parent) for p in written})
     print(f"wrote {len(written)} file(s) in {', '.join(folders) or 'no folder'}")
     return 0

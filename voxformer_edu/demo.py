@@ -74,6 +74,7 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
     t0 = time.perf_counter()
     occupancy_net = pipeline.load_model(stage1_checkpoint or resources.checkpoint_path(STAGE1), kind="occupancy")
     voxformer = pipeline.load_model(stage2_checkpoint or resources.checkpoint_path(STAGE2), kind="voxformer-s")
+    stages = pipeline.Pipeline(voxformer, occupancy_net)
     sample_root, out_dir = Path(sample_root or resources.sample_root()), Path(out_dir)
     files.check_writable(out_dir, "demo's output")  # before any compute
     dataset = SemanticKittiSSC(sample_root, [sequence], depth_dir=None, images=False)  # images read below, whole
@@ -95,8 +96,8 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
             P2, Tr = item["P2"], item["Tr"]
             # 1. stereo depth -> 2. Eq. 1 -> 3. M_in -> 4. M_out -> 5. proposals -> 6. stage 2
             left, right = _stereo_pair(sample_root, sequence, frame)
-            image, stereo, points, m_in, m_out, prediction, samples = _stages(
-                left, right, dataset.calib[seq_dir.name], occupancy_net, voxformer)
+            image, stereo, points, result = _stages(left, right, dataset.calib[seq_dir.name], stages)
+            m_in, m_out, prediction, samples = result.m_in, result.m_out, result.labels, result.attention
             scores["m_in"].add_batch(m_in.astype(np.uint8), target)  # class 1 = "occupied": completion only
             scores["m_out"].add_batch(m_out.astype(np.uint8), item["target_1_2"])
             scores["prediction"].add_batch(prediction, target)
@@ -107,11 +108,12 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
             rec.log_points("world/pseudo_points", points, colors=image[valid], radii=0.03)
             rec.log_voxels("world/m_in", m_in)
             rec.log_voxels("world/m_out", m_out)
-            centres = samples["centres"][0][samples["mask"][0]].numpy()  # (Np, 3)
+            centres = result.proposals  # (Np, 3)
             rec.log_points("world/proposals", centres, colors=np.array([20, 20, 20], np.uint8), radii=0.15)
-            picked = attention_queries(centres, samples["hit"][0, 0][samples["mask"][0]].numpy())
-            picked_pixels = samples["pixels"][0, 0, picked].numpy()  # (n, M, 1, P, 2)
-            _log_attention(rec, centres[picked], picked_pixels, samples["weights"][0, 0, picked].numpy())
+            mask = samples["mask"]  # (Np,) real proposals, the padding left out
+            picked = attention_queries(centres, samples["hit"][0][mask].numpy())
+            picked_pixels = samples["pixels"][0][mask][picked].numpy()  # (n, M, 1, P, 2)
+            _log_attention(rec, centres[picked], picked_pixels, samples["weights"][0][mask][picked].numpy())
             rec.log_voxels("world/prediction", voxels.observed_only(prediction, target))
             rec.log_voxels("world/prediction_unscored", np.where(target == kitti.IGNORE, prediction, 0).astype(np.uint8))
             rec.log_voxels("world/ground_truth", target)
@@ -145,26 +147,21 @@ def rerun_command(path) -> str:
     return f"rerun {shlex.quote(str(path))}"
 
 
-def _stages(left, right, calib: dict, occupancy_net, voxformer):
+def _stages(left, right, calib: dict, stages: pipeline.Pipeline):
     """The pipeline on one stereo pair: stereo depth (full images, then the paper's crop) →
     Eq. 1's pseudo points in the LiDAR frame → M_in → M_out = Θ_occ(M_in) on the 1:2 grid →
     proposals on VoxFormer's query grid (Eq. 2) → stage 2 (cross-attention, mask tokens,
     self-attention, a class per voxel).
 
     Returns:
-        image uint8 (370, 1220, 3), stereo depth float32 (370, 1220) in metres, points (N, 3),
-        M_in bool (256, 256, 32), M_out bool (128, 128, 16), prediction uint8 (256, 256, 32)
-        train ids, and `VoxFormer.predict_with_attention`'s samples.
+        image uint8 (370, 1220, 3), stereo depth float32 (370, 1220) in metres, points (N, 3)
+        in the LiDAR frame, and the `pipeline.FrameResult` of `stages`, with its attention samples.
     """
     H, W = kitti.IMAGE_CROP
     image = np.ascontiguousarray(left[:H, :W])
     stereo = depth.stereo_depth(left, right, calib["P2"], calib["P3"])[:H, :W]
     points = geometry.depth_to_lidar(stereo, calib["P2"], calib["Tr"])
-    m_in = geometry.voxelize(points)
-    m_out = pipeline.occupancy_of(occupancy_net, m_in)  # (128, 128, 16)
-    camera = Camera.from_calib(calib, (H, W))
-    prediction, samples = voxformer.predict_with_attention(torch.from_numpy(image)[None, None], camera, m_out[None])
-    return image, stereo, points, m_in, m_out.numpy(), prediction[0].numpy().astype(np.uint8), samples
+    return image, stereo, points, stages([left], calib, stereo, attention=True)
 
 
 def _stereo_pair(root: Path, sequence: str, frame: int) -> tuple[np.ndarray, np.ndarray]:
@@ -200,11 +197,11 @@ def run_real(out_dir, occupancy_net, voxformer, lmscnet=None, root=None) -> dict
     frame = lidar.read_frame(root or resources.real_root(), "00", 0)
     calib, H, W = frame.calib, *kitti.IMAGE_CROP
     # 1. stereo depth of the real pair -> ... -> 6. VoxFormer-S, as on the sample
-    image, stereo, points, m_in, m_out, prediction, samples = _stages(frame.left, frame.right, calib, occupancy_net,
-                                                                      voxformer)
-    predictions = {"M_in": m_in, "M_out": m_out, "VoxFormer-S": prediction}
+    image, stereo, points, result = _stages(frame.left, frame.right, calib, pipeline.Pipeline(voxformer, occupancy_net))
+    m_in = result.m_in
+    predictions = {"M_in": m_in, "M_out": result.m_out, "VoxFormer-S": result.labels}
     if lmscnet is not None:
-        predictions["LMSCNet*"] = pipeline.predict_frame(lmscnet, [], calib, stereo)
+        predictions["LMSCNet*"] = pipeline.Pipeline(lmscnet)([], calib, stereo).labels
     # 5. scores against the scan's partial truth, in camera 2's view
     truth, observed = frame.partial_truth()
     view = lidar.in_view(calib["P2"], calib["Tr"], (H, W))
@@ -224,8 +221,7 @@ def run_real(out_dir, occupancy_net, voxformer, lmscnet=None, root=None) -> dict
                        radii=0.03)
         rec.log_voxels("world/m_in", m_in)
         rec.log_voxels("world/m_out", predictions["M_out"])
-        rec.log_points("world/proposals", samples["centres"][0][samples["mask"][0]].numpy(),
-                       colors=np.array([20, 20, 20], np.uint8), radii=0.15)
+        rec.log_points("world/proposals", result.proposals, colors=np.array([20, 20, 20], np.uint8), radii=0.15)
         rec.log_voxels("world/prediction", predictions["VoxFormer-S"])
         rec.log_voxels("world/lidar_truth", truth)
     print("\nThe bundled real KITTI frame (sequence 00, frame 0), against its LiDAR scan's partial truth in camera 2's "

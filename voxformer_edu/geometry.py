@@ -29,11 +29,12 @@ import numpy as np
 import torch
 
 from voxformer_edu.grid import BENCHMARK_GRID, VoxelGrid
+from voxformer_edu.kitti import IMAGE_CROP
 
 __all__ = [
     "Camera", "transform_points", "split_projection", "backproject_depth", "depth_to_lidar", "points_to_voxels",
     "voxelize", "depth_to_m_in", "downsample_occupancy", "project_to_image", "image_hits", "normalize_pixels",
-    "lidar_poses", "relative_transform",
+    "lidar_poses", "relative_transform", "frames_at", "lidar_to_frames",
 ]
 
 
@@ -272,6 +273,22 @@ def relative_transform(poses, Tr, ref: int, tgt: int):
     return _inv(L[1]) @ L[0]
 
 
+def frames_at(frame: int, offsets) -> np.ndarray:
+    """The frame index of each offset from `frame` (current first); an offset that falls
+    before the sequence's first frame gives the current frame, as in the release.
+
+    Returns:
+        int64 array (T,).
+    """
+    return np.array([frame + o if frame + o >= 0 else frame for o in offsets], dtype=np.int64)
+
+
+def lidar_to_frames(poses, Tr, frame: int, offsets) -> np.ndarray:
+    """The transforms from frame `frame`'s LiDAR frame to that of each frame at `offsets`
+    (`frames_at`, `relative_transform`): float64 array (T, 4, 4), the identity for offset 0."""
+    return np.stack([relative_transform(poses, Tr, frame, int(f)) for f in frames_at(frame, offsets)])
+
+
 @dataclass
 class Camera:
     """Camera 2 over the T frames of B samples: what projecting a voxel into its images needs.
@@ -304,6 +321,32 @@ class Camera:
         poses = np.eye(4)[None] if lidar_to_frame is None else lidar_to_frame
         as64 = lambda m: torch.as_tensor(np.asarray(m), dtype=torch.float64)[None]  # noqa: E731
         return cls(as64(calib["P2"]), as64(calib["Tr"]), as64(poses), image_hw)
+
+    @classmethod
+    def from_kitti(cls, calib: dict, poses=None, frame: int = 0, offsets=(0,),
+                   image_hw: tuple[int, int] = IMAGE_CROP) -> "Camera":
+        """One sample's camera (B = 1) from a sequence's files: the frames at `offsets` from `frame`.
+
+        Args:
+            calib: `kitti.read_calib`'s dict (its "P2" and "Tr").
+            poses: `kitti.read_poses`' (F, 4, 4) camera-0 poses; may be None when `offsets` is (0,).
+            frame: the current frame's index.
+            offsets: frames relative to the current one, current first (`VoxFormerConfig.frame_offsets`).
+            image_hw: (H, W) of the images the model reads (the paper's 370 x 1220 crop).
+        """
+        if tuple(offsets) == (0,):
+            return cls.from_calib(calib, image_hw)
+        if poses is None:
+            raise ValueError(f"Camera.from_kitti: offsets {tuple(offsets)} need the sequence's poses")
+        return cls.from_calib(calib, image_hw, lidar_to_frames(poses, calib["Tr"], frame, offsets))
+
+    @classmethod
+    def from_batch(cls, batch: dict) -> "Camera":
+        """The camera of a collated batch of dataset items ("P2", "Tr", "lidar_to_frame" and
+        the size of "images" (B, T, H, W, 3))."""
+        H, W = batch["images"].shape[-3:-1]
+        return cls(torch.as_tensor(batch["P2"]), torch.as_tensor(batch["Tr"]), torch.as_tensor(batch["lidar_to_frame"]),
+                   (H, W))
 
     @property
     def n_frames(self) -> int:

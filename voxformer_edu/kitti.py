@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from voxformer_edu.files import atomic_write
-from voxformer_edu.grid import BENCHMARK_GRID
+from voxformer_edu.grid import BENCHMARK_GRID, QUERY_GRID
 
 __all__ = [
     "GRID_SHAPE", "VOXEL_SIZE", "VOX_ORIGIN", "N_VOXELS", "IMAGE_CROP", "LARGEST_IMAGE", "LABELLED_EVERY",
     "IGNORE", "SEQUENCE_00_CALIB", "sequence_00_calibration", "CLASS_NAMES", "N_CLASSES", "CLASS_COLORS",
     "LEARNING_MAP", "LEARNING_MAP_INV", "KittiFormatError", "raw_to_train", "train_to_raw", "completion_target",
-    "pack_bits", "unpack_bits", "read_bin", "write_bin", "read_label", "write_label", "CALIB_KEYS",
+    "pack_bits", "unpack_bits", "read_bin", "write_bin", "write_proposals", "read_proposals", "read_label", "write_label", "CALIB_KEYS",
     "read_calib", "write_calib", "read_poses", "write_poses", "read_image", "write_image", "image_shape",
     "read_depth", "write_depth", "sequence_name", "sequence_names", "sequence_dir", "frame_name", "IMAGES_LEFT",
     "IMAGES_RIGHT", "VOXELS", "DEPTH", "DEPTH_TRUE", "PROPOSALS", "PREDICTIONS", "frame_path",
@@ -250,6 +250,24 @@ def write_bin(path: str | os.PathLike, grid: np.ndarray, shape=GRID_SHAPE) -> No
     if not np.isin(grid, (0, 1)).all():
         raise ValueError(f"write_bin({path}): grid must hold only 0/1 or booleans")
     _write_bytes(Path(path), pack_bits(grid).tobytes())
+
+
+def write_proposals(path: str | os.PathLike, occupancy) -> None:
+    """Write M_out, a bool (or 0/1) array of shape (128, 128, 16) (a tensor is moved to the
+    CPU), as packed bits: the layout of the voxel files (`write_bin`) on the query grid,
+    128·128·16 bits MSB-first in 32,768 bytes, voxel k = x·128·16 + y·16 + z at
+    (byte[k // 8] >> (7 - k % 8)) & 1. The file is written atomically."""
+    if hasattr(occupancy, "detach"):
+        occupancy = occupancy.detach().cpu().numpy()
+    write_bin(path, np.asarray(occupancy), shape=QUERY_GRID.shape)
+
+
+def read_proposals(path: str | os.PathLike) -> np.ndarray:
+    """Read a file of `write_proposals`: bool array (128, 128, 16), indexed [x, y, z]."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: proposals file not found (write them with `voxformer-edu predict` "
+                                "and a stage-1 checkpoint)")
+    return read_bin(path, shape=QUERY_GRID.shape)
 
 
 def read_label(path: str | os.PathLike) -> np.ndarray:
@@ -531,7 +549,7 @@ IMAGES_RIGHT = "image_3"  # camera 3 (right colour), NNNNNN.png
 VOXELS = "voxels"  # the SSC ground truth, NNNNNN.bin .label .invalid .occluded (every 5th frame)
 DEPTH = "depth"  # external depth maps, NNNNNN.npy (float32 metres, camera 2)
 DEPTH_TRUE = "depth_true"  # the generator's true depth, NNNNNN.npy
-PROPOSALS = "proposals"  # stage 1's M_out, NNNNNN.bin on the 1:2 grid (`pipeline.write_proposals`)
+PROPOSALS = "proposals"  # stage 1's M_out, NNNNNN.bin on the 1:2 grid (`write_proposals`)
 PREDICTIONS = "predictions"  # exported predictions, NNNNNN.label (raw ids)
 
 

@@ -59,6 +59,7 @@ from voxformer_edu.backbone import ImageBackbone, ImageBackboneConfig
 from voxformer_edu.geometry import Camera
 from voxformer_edu.grid import BENCHMARK_GRID, QUERY_GRID, VoxelGrid
 from voxformer_edu.kitti import N_CLASSES
+from voxformer_edu.protocol import SemanticModel, upsample_to_benchmark
 from voxformer_edu.queries import Proposals, VoxelQueries
 
 __all__ = [
@@ -96,6 +97,10 @@ class VoxFormerConfig:
     def n_frames(self) -> int:
         """T, the number of images per sample."""
         return len(self.frame_offsets)
+
+    def check(self) -> None:
+        """`check_config`."""
+        check_config(self)
 
     @property
     def queries(self) -> VoxelGrid:
@@ -173,30 +178,6 @@ def check_config(config: VoxFormerConfig) -> None:
             raise ValueError(f"VoxFormerConfig: {name} must be an int >= 0 (0: no such layer), got {getattr(config, name)!r}")
 
 
-def upsample_to_benchmark(grid: Tensor) -> Tensor:
-    """Nearest upsampling of the last three axes to the benchmark grid 256 x 256 x 32.
-
-    Every voxel of a coarser grid is repeated over the fine voxels it covers (a 2 x 2 x 2
-    block at 1:2, the blocks of `kitti.downsample_target`). On labels this is the
-    nearest upsampling of the argmax, which equals the argmax of nearest-upsampled logits.
-
-    Args:
-        grid: Tensor of shape (..., X, Y, Z) giving per-voxel values (train ids
-            (B, X, Y, Z), or logits (B, C, X, Y, Z)) on a grid whose sizes divide
-            (256, 256, 32); indexed [x, y, z] in the LiDAR frame.
-
-    Returns:
-        Tensor of shape (..., 256, 256, 32), same dtype: the input itself when it is
-        already at 256 x 256 x 32.
-    """
-    if grid.ndim < 3 or any(g % n for g, n in zip(GRID_SHAPE, grid.shape[-3:])):
-        raise ValueError(f"upsample_to_benchmark: the last three sizes must divide {GRID_SHAPE}, got {tuple(grid.shape)}")
-    for axis, (g, n) in zip((-3, -2, -1), zip(GRID_SHAPE, grid.shape[-3:])):
-        if g != n:
-            grid = grid.repeat_interleave(g // n, dim=axis)
-    return grid
-
-
 class OutputHead(nn.Module):
     """Output stage (§3.4): trilinear upsampling of the refined voxel features to the output
     grid, then LayerNorm over d and Linear d -> classes for every voxel."""
@@ -223,8 +204,10 @@ class OutputHead(nn.Module):
         return x.movedim(-1, 1)  # (B, n_classes, X, Y, Z)
 
 
-class VoxFormer(nn.Module):
+class VoxFormer(SemanticModel):
     """Stage 2 of VoxFormer (Fig. 2): VoxFormer-S with one frame, VoxFormer-T with several."""
+
+    reads = ("images", "P2", "Tr", "lidar_to_frame", "m_out")
 
     def __init__(self, config: VoxFormerConfig):
         super().__init__()
@@ -244,6 +227,11 @@ class VoxFormer(nn.Module):
         self.register_buffer(
             "voxel_centres", torch.as_tensor(centres, dtype=torch.float32).reshape(-1, 3), persistent=False
         )  # (Nq, 3), metres, LiDAR frame, x-major like the query table
+
+    @property
+    def kind(self) -> str:
+        """"voxformer-s" (the current frame only) or "voxformer-t" (`config.frame_offsets` with earlier frames)."""
+        return "voxformer-s" if self.config.n_frames == 1 else "voxformer-t"
 
     def image_features(self, images: Tensor) -> Tensor:
         """F^2D of every frame.
@@ -408,6 +396,17 @@ class VoxFormer(nn.Module):
             coarser; indexed [x, y, z] in the current LiDAR frame.
         """
         return upsample_to_benchmark(self(images, camera, m_out).argmax(1))
+
+    def inputs_of(self, batch: dict) -> tuple[Tensor, Camera, Tensor]:
+        """(images, camera, m_out) of a collated batch of `data.Stage2Frames` items ("images",
+        "m_out" and the camera's "P2", "Tr", "lidar_to_frame"), on the model's device."""
+        return (batch["images"].to(self.device, non_blocking=True), Camera.from_batch(batch),
+                batch["m_out"].to(self.device, non_blocking=True))
+
+    def prepare_training(self) -> None:
+        """A frozen image trunk encodes each image once per run (`backbone.FeatureCache`)."""
+        if self.backbone.trunk.fully_frozen:
+            self.backbone.cache_features()
 
 
 def _count(module: nn.Module) -> int:

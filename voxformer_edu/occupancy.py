@@ -32,9 +32,13 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
+from voxformer_edu import losses
+from voxformer_edu.kitti import N_CLASSES
+from voxformer_edu.protocol import PipelineModel, SemanticModel
+
 __all__ = [
     "OccupancyConfig", "DoubleConv2d", "Encoder2d", "Decoder2d", "DilatedBranch3d", "OccupancyHead3d",
-    "OccupancyNet", "predict_occupancy",
+    "OccupancyNet", "LMSCNetConfig", "LMSCNet", "predict_occupancy",
 ]
 
 
@@ -47,7 +51,17 @@ class OccupancyConfig:
     head_features: int = 1  # features per height entering the 3D head (1:2 channels = this x output Z)
     head_channels: int = 8  # channels of the 3D head's convolutions
     head_dilations: tuple[int, ...] = (1, 2, 3)  # one residual branch of two dilated 3x3x3 convs per entry
-    classes: int = 2  # logits per voxel: 2 (empty, occupied) for Θ_occ; 20 for the LMSCNet* baseline
+    classes: int = 2  # logits per voxel: 2 (empty, occupied)
+
+    def check(self) -> None:
+        """Consistency checks that would otherwise fail deep inside the forward pass."""
+        X, Y, _ = self.input_shape
+        x, y, _ = self.output_shape
+        if X % 8 or Y % 8:
+            raise ValueError(f"OccupancyConfig: input X, Y must be divisible by 8 (three 2x pools), got {self.input_shape}")
+        if (x, y) != (X // 2, Y // 2):
+            raise ValueError(f"OccupancyConfig: output X, Y must be half the input's ({X // 2}, {Y // 2}), "
+                             f"got {self.output_shape}")
 
     @classmethod
     def paper(cls) -> "OccupancyConfig":
@@ -156,26 +170,17 @@ class OccupancyHead3d(nn.Module):
         return self.classify(x)  # (B, n_logits, X, Y, Z)
 
 
-class OccupancyNet(nn.Module):
-    """Θ_occ: M_in (B, X, Y, Z) at 0.2 m -> occupancy logits (B, 2, X/2, Y/2, Z') at 0.4 m.
+class OccupancyNet(PipelineModel):
+    """Θ_occ: M_in (B, X, Y, Z) at 0.2 m -> occupancy logits (B, 2, X/2, Y/2, Z') at 0.4 m."""
 
-    With `OccupancyConfig.classes` = 20 the same network predicts the 20 classes of SSC
-    from M_in alone: the paper's LMSCNet* baseline (LMSCNet on pseudo-LiDAR from depth,
-    Table 1), here at 1:2.
-    """
+    kind = "occupancy"
+    reads = ("m_in",)
+    scored_against = "target_1_2"
 
     def __init__(self, config: OccupancyConfig):
         super().__init__()
-        X, Y, Z = config.input_shape
-        x, y, z = config.output_shape
-        if X % 8 or Y % 8:
-            raise ValueError(
-                f"OccupancyConfig: input X, Y must be divisible by 8 (three 2x pools), got {config.input_shape}"
-            )
-        if (x, y) != (X // 2, Y // 2):
-            raise ValueError(
-                f"OccupancyConfig: output X, Y must be half the input's ({X // 2}, {Y // 2}), got {config.output_shape}"
-            )
+        config.check()
+        Z, z = config.input_shape[2], config.output_shape[2]
         self.config = config
         self.encoder = Encoder2d(Z, config.encoder_channels)
         self.decoder = Decoder2d(config.encoder_channels, config.decoder_channels, config.head_features * z)
@@ -204,7 +209,7 @@ class OccupancyNet(nn.Module):
         Returns:
             Tensor of shape (B, C, x, y, z) = (B, 2, 128, 128, 16) giving the logits of
             empty (channel 0) and occupied (channel 1) for every voxel of the 0.4 m grid;
-            with `classes` = 20, C = 20 class logits (train ids 0..19).
+            for `LMSCNet`, C = 20 class logits (train ids 0..19).
         """
         if m_in.ndim != 4 or tuple(m_in.shape[1:]) != tuple(self.config.input_shape):
             raise ValueError(
@@ -225,6 +230,43 @@ class OccupancyNet(nn.Module):
         volume = bev.view(B, n_feat, z, x, y).permute(0, 1, 3, 4, 2)  # (B, F, x, y, z)
         # 5. 3D head: two (or `classes`) logits per voxel.
         return self.head(volume)  # (B, C, x, y, z)
+
+
+    def inputs_of(self, batch: dict) -> tuple[torch.Tensor]:
+        """(M_in,): the batch's "m_in" (B, 256, 256, 32) on the model's device."""
+        return (torch.as_tensor(batch["m_in"]).to(self.device, non_blocking=True),)
+
+    def loss(self, logits: torch.Tensor, target: torch.Tensor, class_weights: torch.Tensor | None = None,
+             pos_weight: float | None = None) -> dict[str, torch.Tensor]:
+        """{"loss": `losses.occupancy_bce_loss`} against the 1:2 train ids (occupied = not 0, not 255)."""
+        if class_weights is not None:
+            raise ValueError("occupancy: the BCE of occupancy takes pos_weight, not class weights")
+        return {"loss": losses.occupancy_bce_loss(logits, target, pos_weight=pos_weight)}
+
+    @torch.no_grad()
+    def predict_batch(self, batch: dict) -> torch.Tensor:
+        """M_out of a batch: bool Tensor (B, 128, 128, 16) on the model's device (`predict_occupancy`)."""
+        return predict_occupancy(self.logits_of(batch))
+
+
+@dataclass
+class LMSCNetConfig(OccupancyConfig):
+    """Θ_occ's shape with a 20-class head: the LMSCNet* baseline."""
+
+    classes: int = N_CLASSES  # logits per voxel: empty + 19 semantic classes
+
+
+class LMSCNet(SemanticModel, OccupancyNet):
+    """The paper's LMSCNet* baseline (LMSCNet on pseudo-LiDAR from depth, Table 1), here at
+    1:2: Θ_occ with 20 class logits per voxel, predicting SSC from M_in alone (no image
+    features), trained and scored like stage 2."""
+
+    kind = "lmscnet"
+
+    def __init__(self, config: LMSCNetConfig):
+        if config.classes != N_CLASSES:
+            raise ValueError(f"LMSCNetConfig: classes must be {N_CLASSES} (empty + 19 classes), got {config.classes}")
+        super().__init__(config)
 
 
 def predict_occupancy(logits: torch.Tensor) -> torch.Tensor:

@@ -20,7 +20,7 @@ stage 1's occupancy M_out (128 x 128 x 16) with the release's loss, `losses.ssc_
 on the model's output grid: `target_1_2` (128 x 128 x 16) for `tiny`, the full
 256 x 256 x 32 target for `paper`. M_out comes either from a stage-1 model.pt run once per
 frame on M_in when training starts (`stage1_checkpoint`; kept in memory as packed bits), or
-from the packed-bit files that `pipeline.predict_proposals` (`voxformer-edu predict` with
+from the packed-bit files that `export.predict_proposals` (`voxformer-edu predict` with
 a stage-1 checkpoint) writes once (`proposals_dir`). Validation is always on the benchmark grid 256 x 256 x 32
 (`VoxFormer.predict`), with the benchmark's scores per range (`evaluation`).
 
@@ -70,19 +70,17 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as tdist
 from tqdm import tqdm
 
 from voxformer_edu import distributed, files, kitti, losses
-from voxformer_edu.checkpoint import (MODELS, _first_line, build_model, load_checkpoint, model_config, portable_path,
-                                     resolve_recorded_path, save_checkpoint)
-from voxformer_edu.data import SemanticKittiSSC
+from voxformer_edu.checkpoint import (MODELS, _first_line, build_model, load_checkpoint, load_model, model_config,
+                                     portable_path, resolve_recorded_path, save_checkpoint)
+from voxformer_edu.data import M_OUT_BYTES, SemanticKittiSSC, frames_for, m_in_of, m_out_of
 from voxformer_edu.distributed import World
-from voxformer_edu.evaluation import evaluate_ssc, evaluate_stage1, scalar_scores
-from voxformer_edu.model import VoxFormerConfig
-from voxformer_edu.model import check_config as check_voxformer_config
-from voxformer_edu.pipeline import Stage1Frames, Stage2Frames, camera_of, load_model
+from voxformer_edu.evaluation import evaluate, scalar_scores
 
 __all__ = ["TrainConfig", "CLASS_WEIGHTS", "ConfigError", "check_config", "configured_model", "canonical_config",
            "recorded_config", "lr_at", "EpochSampler", "stage2_class_weights", "make_optimizer", "TrainingDiverged",
@@ -179,9 +177,7 @@ def check_config(cfg: TrainConfig) -> None:
         name = "pretrained" if "pretrained" in str(exc) else "preset"
         raise ConfigError(name, f"TrainConfig.{name}: {exc}") from None
     try:
-        config = configured_model(cfg)  # the options name fields of the model's config
-        if isinstance(config, VoxFormerConfig):
-            check_voxformer_config(config)
+        configured_model(cfg).check()  # the options name fields of the model's config, consistently
     except (TypeError, ValueError) as exc:
         raise ConfigError("model_options", f"TrainConfig.model_options {cfg.model_options}: {_first_line(exc)}") \
             from None
@@ -308,7 +304,7 @@ def stage2_class_weights(cfg: TrainConfig, frames: SemanticKittiSSC, key: str, w
     Args:
         cfg: the run's configuration.
         frames: the training frames (read for "dataset" only; images need not be read).
-        key: the item's target on the grid the loss sees, "target" or "target_1_2" (`target_key`).
+        key: the item's target on the grid the loss sees, "target" or "target_1_2" (`protocol.target_key`).
         world: the processes sharing out the counting.
 
     Returns:
@@ -327,16 +323,6 @@ def _class_weights(cfg: TrainConfig, state: dict | None, key: str, world: World,
         return state["class_weights"].to(device)
     labels = SemanticKittiSSC(cfg.dataset, cfg.train_sequences, depth_dir=None, images=False)
     return stage2_class_weights(cfg, labels, key, world).to(device)
-
-
-def target_key(model) -> str:
-    """The item key of the target on a model's output grid: "target" (256 x 256 x 32) or "target_1_2"."""
-    shape = tuple(model.config.output_shape)
-    if shape == kitti.GRID_SHAPE:
-        return "target"
-    if shape == tuple(n // 2 for n in kitti.GRID_SHAPE):
-        return "target_1_2"
-    raise ValueError(f"no target at the output grid {shape}: train at {kitti.GRID_SHAPE} or at 1:2")
 
 
 # ----------------------------------------------------------------------------------------
@@ -420,10 +406,53 @@ def _check_out(out: Path, resume: bool, overwrite: bool, world: World) -> None:
     distributed.barrier(world)
 
 
-def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, progress: bool, workers: int) -> dict:
-    out, device, row = Path(cfg.out), world.device, MODELS[cfg.model]
+def _shared_m_out(stage1, cfg: TrainConfig, sequences, world: World, progress: bool) -> np.ndarray:
+    """Stage 1's M_out of the labelled frames of `sequences`, packed (n, 32768) in
+    `data.Stage2Frames`' order: each process computes every world-size-th frame, and the
+    rows are summed over the processes, so that every one holds them all."""
+    depth = SemanticKittiSSC(cfg.dataset, sequences, depth_dir=cfg.depth_dir, images=False, targets=False,
+                             labelled=True)
+    packed = np.zeros((len(depth), M_OUT_BYTES), np.uint8)  # (n, 32768), this rank's rows filled
+    with tqdm(range(world.rank, len(depth), world.size), desc="stage 1 -> M_out", unit="frame",
+              disable=not progress) as bar:
+        for i in bar:
+            packed[i] = kitti.pack_bits(m_out_of(stage1, m_in_of(depth[i])))
+    return distributed.sum_over_ranks(packed, world)
 
-    # 1. The model (the same initialisation on every rank) and its optimiser.
+
+@dataclass
+class _Run:
+    """A training in progress: its model, optimiser, data and position."""
+
+    cfg: TrainConfig
+    world: World
+    net: torch.nn.Module  # the model (`protocol.PipelineModel`)
+    model: torch.nn.Module  # the same, wrapped in DistributedDataParallel under torchrun
+    optimizer: torch.optim.Optimizer
+    batches: object  # iterator over the training batches, from the current sample on
+    val_set: object  # the validation frames, or None
+    weights: torch.Tensor | None  # Eq. 6's class weights, for a class-weighted loss
+    step: int = 0
+    samples: int = 0  # position in the global sample order
+    history: list = field(default_factory=list)
+
+    def state(self) -> dict:
+        """The training state a checkpoint stores beside the model (`resume` reads it)."""
+        distributed.check_replicas(self.net, self.world)
+        state = {"train_config": recorded_config(self.cfg), "optimizer": self.optimizer.state_dict(),
+                 "rng": distributed.gather_rng(self.world), "world_size": self.world.size, "step": self.step,
+                 "samples": self.samples, "history": self.history}
+        if self.weights is not None:
+            state["class_weights"] = self.weights.cpu()
+        return state
+
+
+def _setup(cfg: TrainConfig, world: World, resume: bool, progress: bool, workers: int) -> tuple[_Run, dict | None]:
+    """The model (the same initialisation on every rank), its optimiser, the data and, with
+    `resume`, the state of the checkpoint it continues (also returned)."""
+    out, device = Path(cfg.out), world.device
+
+    # 1. The model and its optimiser.
     torch.manual_seed(cfg.seed)
     try:
         net = build_model(cfg.model, configured_model(cfg)).to(device)
@@ -435,7 +464,7 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
     if world.rank > 0:  # rank 0 keeps a single process's stream; the others draw their own dropout
         torch.manual_seed(cfg.seed + 1_000_003 * world.rank)
     optimizer = make_optimizer(net, cfg)
-    step, samples, history, state = 0, 0, [], None  # samples: position in the global sample order
+    step, samples, history, state = 0, 0, [], None
     if resume:
         path = out / "checkpoint.pt"
         state = load_checkpoint(path)
@@ -456,26 +485,22 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
                 from None
         step, samples, history = state["step"], state["samples"], list(state["history"])
 
-    # 2. The data: M_in and targets (stage-1 models); images, M_out and targets (VoxFormer).
-    if row.stage == 1:
-        def frames(sequences, full_target=False):
-            return Stage1Frames(cfg.dataset, sequences, cfg.depth_dir, progress, full_target=full_target)
+    # 2. The data, as the model reads it (`protocol`): M_in; or the images and M_out.
+    stage1 = load_model(cfg.stage1_checkpoint, device, kind="occupancy") if cfg.stage1_checkpoint else None
 
-        train_set = frames(cfg.train_sequences)
-        val_set = frames(cfg.val_sequences, full_target=row.semantic) if cfg.val_sequences else None
-    else:
-        stage1 = load_model(cfg.stage1_checkpoint, device, kind="occupancy") if cfg.stage1_checkpoint else None
+    def frames(sequences, key):
+        source = {}
+        if stage1 is not None:
+            source = {"m_out": _shared_m_out(stage1, cfg, sequences, world, progress)}
+        elif cfg.proposals_dir is not None:
+            source = {"proposals_dir": cfg.proposals_dir}
+        return frames_for(net, cfg.dataset, sequences, keys=(key,), depth_dir=cfg.depth_dir, progress=progress,
+                          **source)
 
-        def frames(sequences):
-            return Stage2Frames(cfg.dataset, sequences, net.config.frame_offsets, stage1, cfg.proposals_dir,
-                                cfg.depth_dir, world=world, progress=progress)
-
-        train_set = frames(cfg.train_sequences)
-        val_set = frames(cfg.val_sequences) if cfg.val_sequences else None
-        if net.backbone.trunk.fully_frozen:  # a frozen trunk encodes each image once per run (backbone.FeatureCache)
-            net.backbone.cache_features()
-    key = target_key(net)
-    weights = _class_weights(cfg, state, key, world, device) if row.semantic else None
+    train_set = frames(cfg.train_sequences, net.target_key)
+    val_set = frames(cfg.val_sequences, net.scored_against) if cfg.val_sequences else None
+    net.prepare_training()
+    weights = _class_weights(cfg, state, net.target_key, world, device) if net.class_weighted else None
     if len(train_set) == 0:
         raise ValueError(f"{cfg.dataset}: no labelled frames in sequences {cfg.train_sequences}")
     sampler = EpochSampler(len(train_set), cfg.seed, start=samples, rank=world.rank, world_size=world.size)
@@ -489,72 +514,76 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
     model = net
     if world.size > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+    return _Run(cfg, world, net, model, optimizer, batches, val_set, weights, step, samples, history), state
 
-    def training_state() -> dict:
-        distributed.check_replicas(net, world)
-        state = {"train_config": recorded_config(cfg), "optimizer": optimizer.state_dict(),
-                 "rng": distributed.gather_rng(world), "world_size": world.size, "step": step, "samples": samples,
-                 "history": history}
-        if weights is not None:
-            state["class_weights"] = weights.cpu()
-        return state
 
-    # 4. The loop.
-    model.train()
-    with tqdm(total=cfg.steps, initial=step, desc=cfg.model, unit="step", disable=not progress) as bar:
-        t0, start = time.perf_counter(), step
+def _step(run: _Run) -> None:
+    """One optimiser step on the next batch, logged in `run.history`.
+
+    Raises:
+        TrainingDiverged: the loss or the gradient norm is not finite (the step is not taken).
+    """
+    cfg, net, device = run.cfg, run.net, run.world.device
+    batch = next(run.batches)
+    for group in run.optimizer.param_groups:
+        group["lr"] = lr_at(run.step, cfg)
+    target = batch[net.target_key].to(device, non_blocking=True)
+    logits = run.model(*net.inputs_of(batch))
+    parts = net.loss(logits, target, run.weights, cfg.pos_weight)
+    run.optimizer.zero_grad(set_to_none=True)
+    parts["loss"].backward()
+    norm = float(torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip))  # the same on every rank
+    logged = distributed.mean_over_ranks(torch.stack(list(parts.values())), run.world).tolist()  # all ranks' loss
+    if not (math.isfinite(logged[0]) and math.isfinite(norm)):  # never a step on NaN: it would write NaN weights
+        raise TrainingDiverged(f"step {run.step + 1}: the loss is {logged[0]:.4g} and the gradient norm {norm:.4g}; "
+                               "training diverged and stops before the step")
+    run.optimizer.step()
+    run.step, run.samples = run.step + 1, run.samples + cfg.batch_size * run.world.size
+    run.history.append({"step": run.step, **dict(zip(parts, logged))})
+
+
+def _validate(run: _Run) -> str:
+    """Score the model on the validation frames, log it in `run.history`; the line to print."""
+    distributed.broadcast_buffers(run.net, run.world)
+    scores = scalar_scores(evaluate(run.net, run.val_set, world=run.world), run.net.score_keys)
+    run.history.append({"step": run.step, "val": scores})
+    line = ", ".join(f"{r} m {100 * s['iou']:.2f}" for r, s in scores.items())
+    if "miou" in run.net.score_keys:
+        line += f"; mIoU {100 * scores['51.2']['miou']:.2f}"
+    return f"step {run.step}: val IoU {line}"
+
+
+def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, progress: bool, workers: int) -> dict:
+    out = Path(cfg.out)
+    run, state = _setup(cfg, world, resume, progress, workers)
+    saved = state["step"] if state is not None else None  # the step of the last checkpoint written
+    run.model.train()
+    with tqdm(total=cfg.steps, initial=run.step, desc=cfg.model, unit="step", disable=not progress) as bar:
+        t0, start = time.perf_counter(), run.step
         last = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
         payload = None
-        while step < last:
-            batch = next(batches)
-            for group in optimizer.param_groups:
-                group["lr"] = lr_at(step, cfg)
-            target = batch[key].to(device, non_blocking=True)
-            if row.stage == 1:
-                logits = model(batch["m_in"].to(device, non_blocking=True))
-            else:
-                logits = model(batch["images"].to(device, non_blocking=True), camera_of(batch),
-                               batch["m_out"].to(device, non_blocking=True))
-            if row.semantic:
-                parts = losses.ssc_loss(logits, target, weights)
-            else:
-                parts = {"loss": losses.occupancy_bce_loss(logits, target, pos_weight=cfg.pos_weight)}
-            optimizer.zero_grad(set_to_none=True)
-            parts["loss"].backward()
-            norm = float(torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip))  # the same on every rank
-            logged = distributed.mean_over_ranks(torch.stack(list(parts.values())), world).tolist()  # all ranks' loss
-            if not (math.isfinite(logged[0]) and math.isfinite(norm)):  # never a step on NaN: it would write NaN weights
-                saved = payload["step"] if payload is not None else (state["step"] if state is not None else None)
-                raise TrainingDiverged(f"step {step + 1}: the loss is {logged[0]:.4g} and the gradient norm "
-                                       f"{norm:.4g}; training diverged and stops before the step (last checkpoint: "
-                                       f"{'none' if saved is None else f'step {saved}'}); lower the learning rate "
-                                       "or check the data")
-            optimizer.step()
-            step, samples = step + 1, samples + cfg.batch_size * world.size
-            history.append({"step": step, **dict(zip(parts, logged))})
+        while run.step < last:
+            try:
+                _step(run)
+            except TrainingDiverged as exc:
+                raise TrainingDiverged(f"{exc} (last checkpoint: {'none' if saved is None else f'step {saved}'}); "
+                                       "lower the learning rate or check the data") from None
             bar.update(1)
-            rate = cfg.batch_size * world.size * (step - start) / (time.perf_counter() - t0)
-            bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", samples_per_s=f"{rate:.2f}")
-            if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
-                distributed.broadcast_buffers(net, world)
-                if row.semantic:
-                    scores = scalar_scores(evaluate_ssc(net, val_set, world=world),
-                                           ("iou", "precision", "recall", "miou"))
-                else:
-                    scores = scalar_scores(evaluate_stage1(net, val_set, world=world)["m_out"])
-                history.append({"step": step, "val": scores})
-                line = ", ".join(f"{r} m {100 * s['iou']:.2f}" for r, s in scores.items())
-                if row.semantic:
-                    line += f"; mIoU {100 * scores['51.2']['miou']:.2f}"
+            rate = cfg.batch_size * world.size * (run.step - start) / (time.perf_counter() - t0)
+            bar.set_postfix(loss=f"{run.history[-1]['loss']:.4f}", samples_per_s=f"{rate:.2f}")
+            if run.val_set is not None and (run.step % cfg.val_every == 0 or run.step == cfg.steps):
+                line = _validate(run)
                 if world.main:
-                    bar.write(f"step {step}: val IoU {line}")
-            if step % cfg.checkpoint_every == 0 or step == last:
-                payload = training_state()
+                    bar.write(line)
+            if run.step % cfg.checkpoint_every == 0 or run.step == last:
+                payload = run.state()
                 if world.main:
-                    save_checkpoint(out / "checkpoint.pt", net, **payload)
+                    save_checkpoint(out / "checkpoint.pt", run.net, **payload)
+                saved = run.step
                 distributed.barrier(world)  # no rank goes on before the file is there
-    final = payload if payload is not None and payload["step"] == step else training_state()
-    if step == cfg.steps and world.main:  # the finished model, without optimiser state
-        save_checkpoint(out / "model.pt", net, compact=True, **{k: final[k] for k in ("train_config", "step", "history")})
+    final = payload if payload is not None and payload["step"] == run.step else run.state()
+    if run.step == cfg.steps and world.main:  # the finished model, without optimiser state
+        save_checkpoint(out / "model.pt", run.net, compact=True,
+                        **{k: final[k] for k in ("train_config", "step", "history")})
     distributed.barrier(world)
-    return {"model": net.state_dict(), **final}
+    return {"model": run.net.state_dict(), **final}
