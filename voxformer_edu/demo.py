@@ -22,14 +22,12 @@ matplotlib.use("Agg")  # the demo writes files; it never opens a window
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from voxformer_edu import (  # noqa: E402
     depth, files, geometry, kitti, lidar, metrics, pipeline, record, resources, viz, voxels,
 )
 from voxformer_edu.data import SemanticKittiSSC  # noqa: E402
-from voxformer_edu.geometry import Camera  # noqa: E402
 
 __all__ = ["run", "run_real", "attention_queries", "write_figures", "rerun_command"]
 
