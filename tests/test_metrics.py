@@ -13,7 +13,7 @@ from voxformer_edu.metrics import (
     RangeMetrics,
     SSCMetrics,
     crop_to_range,
-    evaluate_predictions,
+    score_label_files,
     format_results,
     results_to_json,
 )
@@ -272,7 +272,7 @@ def kitti_root(tmp_path_factory):
 
 
 def test_evaluate_perfect_predictions(kitti_root):
-    results = evaluate_predictions(kitti_root, kitti_root, ["08"])
+    results = score_label_files(kitti_root, kitti_root, ["08"])
     assert list(results) == [12.8, 25.6, 51.2]
     for scores in results.values():
         assert scores["iou"] == scores["precision"] == scores["recall"] == 1.0
@@ -299,7 +299,7 @@ def test_evaluate_imperfect_prediction(kitti_root, tmp_path):
     pred_dir = tmp_path / "sequences/08/predictions"
     for frame in (0, 5):
         kitti.write_label(pred_dir / f"{kitti.frame_name(frame)}.label", np.full(kitti.GRID_SHAPE, 10, np.uint16))
-    scores = evaluate_predictions(kitti_root, tmp_path, 8, ranges=(51.2,))[51.2]
+    scores = score_label_files(kitti_root, tmp_path, 8, ranges=(51.2,))[51.2]
     # Every voxel predicted car: recall 1; precision = IoU = share of occupied targets.
     conf = scores["confusion"]
     assert conf[0].sum() == 0 and conf[2:].sum() == 0
@@ -312,7 +312,7 @@ def test_evaluate_imperfect_prediction(kitti_root, tmp_path):
 def test_evaluate_missing_prediction_raises(kitti_root, tmp_path):
     kitti.write_label(tmp_path / "sequences/08/predictions/000000.label", np.zeros(kitti.GRID_SHAPE, np.uint16))
     with pytest.raises(kitti.KittiFormatError, match=r"000005\.label: prediction file not found"):
-        evaluate_predictions(kitti_root, tmp_path, ["08"])
+        score_label_files(kitti_root, tmp_path, ["08"])
 
 
 @pytest.mark.parametrize("raw_id, match", [(52, r"raw ids \[52\].*no SSC class"), (7, r"do(es)? not define: \[7\]")])
@@ -324,13 +324,13 @@ def test_evaluate_bad_prediction_ids_raise(kitti_root, tmp_path, raw_id, match):
         raw[3, 4, 5] = raw_id
         raw.astype("<u2").tofile(pred_dir / f"{kitti.frame_name(frame)}.label")  # write_label refuses id 7
     with pytest.raises(kitti.KittiFormatError, match=match):
-        evaluate_predictions(kitti_root, tmp_path, ["08"])
+        score_label_files(kitti_root, tmp_path, ["08"])
 
 
 def test_evaluate_sequence_without_frames(tmp_path):
     (tmp_path / "sequences/08/voxels").mkdir(parents=True)
     with pytest.raises(kitti.KittiFormatError, match="no NNNNNN.label"):
-        evaluate_predictions(tmp_path, tmp_path, ["08"])
+        score_label_files(tmp_path, tmp_path, ["08"])
 
 
 def test_paper_table1_rows_are_consistent():

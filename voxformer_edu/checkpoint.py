@@ -50,7 +50,7 @@ __all__ = [
     "check_kind", "portable_path", "resolve_recorded_path", "m_out_source",
 ]
 
-FORMAT = 2  # the checkpoint layout written here; 1 was the trainer's settings without the model's config
+FORMAT = 2  # the checkpoint layout written here (format 1, the trainer's settings alone, is refused: see above)
 # What a compact file (the trainer's model.pt) stores in float16: VoxFormer's query table Q, one
 # row of d per query voxel, 8.4 M of the small preset's 8.6 M numbers (`queries.VoxelQueries`).
 # Loading casts it back to float32 (`load_state_dict` copies into the float32 parameter).

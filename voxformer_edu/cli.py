@@ -47,7 +47,7 @@ def _synth(args) -> int:
 def _evaluate(args) -> int:
     from voxformer_edu import metrics
 
-    results = metrics.evaluate_predictions(args.dataset, args.predictions, args.sequences)
+    results = metrics.score_label_files(args.dataset, args.predictions, args.sequences)
     if args.json:
         print(json.dumps(metrics.results_to_json(results)))
     else:

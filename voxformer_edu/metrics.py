@@ -12,7 +12,7 @@ unlabelled) are never counted. From that matrix `conf`:
   of IoU_c over the 19 semantic classes 1..19 (empty, class 0, is left out).
 
 The paper also scores three volumes ahead of the car: 12.8 m, 25.6 m and 51.2 m deep
-(`RANGES`, `crop_to_range`, `RangeMetrics`). `evaluate_predictions` reads exported
+(`RANGES`, `crop_to_range`, `RangeMetrics`). `score_label_files` reads exported
 predictions from disk like the benchmark's own script and `format_results` prints them
 like the paper's Table 1.
 """
@@ -28,7 +28,7 @@ from voxformer_edu import kitti
 from voxformer_edu.grid import BENCHMARK_GRID, RANGES_M
 
 __all__ = [
-    "RANGES", "DEFAULT_RANGES", "crop_to_range", "SSCMetrics", "RangeMetrics", "voxel_errors", "evaluate_predictions",
+    "RANGES", "DEFAULT_RANGES", "crop_to_range", "SSCMetrics", "RangeMetrics", "voxel_errors", "score_label_files",
     "check_scored", "results_to_json", "format_results", "PAPER_TABLE1",
 ]
 
@@ -248,7 +248,7 @@ def voxel_errors(prediction, target) -> dict[str, np.ndarray]:
             "wrong_class": occupied & truth & (prediction != target)}
 
 
-def evaluate_predictions(dataset_root, predictions_root, sequences, ranges=DEFAULT_RANGES) -> dict:
+def score_label_files(dataset_root, predictions_root, sequences, ranges=DEFAULT_RANGES) -> dict:
     """Score exported predictions against the SSC ground truth, like the benchmark's script.
 
     For every labelled frame NNNNNN of every sequence XX (`kitti.labelled_frames`):
@@ -329,7 +329,7 @@ def format_results(results: dict) -> str:
     """A text table of scores laid out like the paper's Table 1.
 
     Args:
-        results: {range_m: compute-dict} as returned by `evaluate_predictions` or
+        results: {range_m: compute-dict} as returned by `score_label_files` or
             `RangeMetrics.compute` (the "ranges" of `results_to_json` work too).
 
     Returns:
@@ -361,7 +361,7 @@ def results_to_json(results: dict) -> dict:
     full-volume score; "ranges" holds every range.
 
     Args:
-        results: {range_m: compute-dict} as returned by `evaluate_predictions`.
+        results: {range_m: compute-dict} as returned by `score_label_files`.
 
     Returns:
         {"iou", "precision", "recall", "miou": floats in [0, 1]; "iou_per_class": 20

@@ -143,7 +143,7 @@ class VoxFormerConfig:
         """The paper's query grid on a CPU budget: `tiny`'s widths (ResNet-18 at a quarter
         width, d = 32, 4 heads of 4 points, one layer of each attention) on the paper's
         128 x 128 x 16 queries of 0.4 m, one per voxel of stage 1's M_out, so a pole or a
-        person is no longer smaller than its query; logits at 128 x 128 x 16 (train against
+        person is not smaller than its query; logits at 128 x 128 x 16 (train against
         `target_1_2`), like LMSCNet*'s."""
         return replace(cls.tiny(temporal), query_grid=QUERY_GRID.shape)
 
