@@ -60,7 +60,7 @@ def torchrun(args, timeout=240):
 
 def build(cfg):
     """The freshly initialised model of a training config."""
-    return checkpoint.build_model(cfg.model, checkpoint.model_config(cfg.model, cfg.preset))
+    return checkpoint.build_model(cfg.model.kind, cfg.model.model_config())
 
 
 def reference_stage1(cfg, frames, average: bool):
@@ -109,7 +109,7 @@ def test_ddp_stage1_averages_gradients(root, tmp_path):
     checkpoint = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["step"] == 3 and checkpoint["world_size"] == 2 and len(checkpoint["rng"]) == 2
 
-    cfg = train.TrainConfig(**state["train_config"])
+    cfg = train.config_from_record(state["train_config"], out / "model.pt")
     frames = data.Stage1Frames(root, ["00"], progress=False)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -135,10 +135,10 @@ from voxformer_edu import distributed, train
 
 sample, stage1, out = sys.argv[1:]
 world = distributed.setup_world("cpu")  # the group outlives the three runs below
-base = dict(model="voxformer-s", dataset=sample, train_sequences=("00",), stage1_checkpoint=stage1, steps=2, warmup_steps=1,
-            checkpoint_every=1, seed=1)
-full = train.train(train.TrainConfig.tiny(**base, val_sequences=("00",), val_every=2, out=out + "/full"), progress=False)
-part = train.TrainConfig.tiny(**base, out=out + "/part")
+base = dict(model=train.recipe("voxformer-s", "tiny", m_out=stage1), dataset=sample, train_sequences=("00",), steps=2,
+            warmup_steps=1, checkpoint_every=1, seed=1)
+full = train.train(train.TrainConfig(**base, val_sequences=("00",), val_every=2, out=out + "/full"), progress=False)
+part = train.TrainConfig(**base, out=out + "/part")
 train.train(part, stop_at=1, progress=False)
 resumed = train.train(part, resume=True, progress=False)
 torch.save({"full": full["model"], "resumed": resumed["model"]}, f"{out}/rank{world.rank}.pt")

@@ -190,8 +190,8 @@ _TRAIN_TWICE = textwrap.dedent("""
     import hashlib, sys, torch
     from voxformer_edu import train
     root, out = sys.argv[1:]
-    cfg = train.TrainConfig.tiny(dataset=root, train_sequences=("00",), steps=1, warmup_steps=1, lr=1e-3,
-                                 checkpoint_every=10, val_every=10, out=out)  # the race was in the first step
+    cfg = train.TrainConfig(model=train.recipe("occupancy", "tiny"), dataset=root, train_sequences=("00",), steps=1,
+                            warmup_steps=1, lr=1e-3, checkpoint_every=10, val_every=10, out=out)  # the race: step 1
     state = train.train(cfg, progress=False, device="cpu")
     digest = hashlib.sha1(b"".join(v.numpy().tobytes() for v in state["model"].values()))
     print(torch.get_num_threads(), digest.hexdigest())
@@ -479,29 +479,29 @@ def test_committed_voxformer_finds_its_stage1_from_any_directory(sample_copy, tm
 
 def test_stage1_path_is_recorded_relative_to_a_sibling_run_and_absolute_elsewhere(tmp_path):
     runs = tmp_path / "checkpoints"
-    cfg = train.canonical_config(train.TrainConfig(model="voxformer-s", stage1_checkpoint=str(runs / "s1" / "model.pt"),
+    near = train.VoxFormerTraining(m_out=str(runs / "s1" / "model.pt"))
+    cfg = train.canonical_config(train.TrainConfig(model=near, out=str(runs / "s2")))
+    assert train.recorded_config(cfg)["model"]["m_out"] == "../s1/model.pt"
+    far = train.canonical_config(train.TrainConfig(model=train.VoxFormerTraining(m_out="/opt/s1/model.pt"),
                                                    out=str(runs / "s2")))
-    assert train.recorded_config(cfg)["stage1_checkpoint"] == "../s1/model.pt"
-    far = train.canonical_config(train.TrainConfig(model="voxformer-s", stage1_checkpoint="/opt/s1/model.pt",
-                                                   out=str(runs / "s2")))
-    assert train.recorded_config(far)["stage1_checkpoint"] == str(Path("/opt/s1/model.pt").resolve())
+    assert train.recorded_config(far)["model"]["m_out"] == str(Path("/opt/s1/model.pt").resolve())
 
 
 def test_resume_accepts_the_same_folder_written_relative_or_absolute(stage1_root, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    base = dict(dataset=str(stage1_root), train_sequences=("00",), steps=2, warmup_steps=1, checkpoint_every=1,
-                val_every=10)
-    train.train(train.TrainConfig.tiny(**base, out="run"), stop_at=1, progress=False, device="cpu")
-    state = train.train(train.TrainConfig.tiny(**base, out=str(tmp_path / "run")), resume=True, progress=False,
+    base = dict(model=train.recipe("occupancy", "tiny"), dataset=str(stage1_root), train_sequences=("00",), steps=2,
+                warmup_steps=1, checkpoint_every=1, val_every=10)
+    train.train(train.TrainConfig(**base, out="run"), stop_at=1, progress=False, device="cpu")
+    state = train.train(train.TrainConfig(**base, out=str(tmp_path / "run")), resume=True, progress=False,
                         device="cpu")
     assert state["step"] == 2
 
 
 def test_resume_accepts_sequence_0_for_00(stage1_root, tmp_path):
-    base = dict(dataset=str(stage1_root), steps=2, warmup_steps=1, checkpoint_every=1, val_every=10,
-                out=str(tmp_path / "run"))
-    train.train(train.TrainConfig.tiny(**base, train_sequences=("00",)), stop_at=1, progress=False, device="cpu")
-    state = train.train(train.TrainConfig.tiny(**base, train_sequences=("0",)), resume=True, progress=False,
+    base = dict(model=train.recipe("occupancy", "tiny"), dataset=str(stage1_root), steps=2, warmup_steps=1,
+                checkpoint_every=1, val_every=10, out=str(tmp_path / "run"))
+    train.train(train.TrainConfig(**base, train_sequences=("00",)), stop_at=1, progress=False, device="cpu")
+    state = train.train(train.TrainConfig(**base, train_sequences=("0",)), resume=True, progress=False,
                         device="cpu")
     assert state["step"] == 2 and state["train_config"]["train_sequences"] == ("00",)
 

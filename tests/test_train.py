@@ -28,11 +28,11 @@ def root(tmp_path_factory, calib):
     return root
 
 
-def config(root, out, **kw):
-    base = dict(model="occupancy", preset="tiny", dataset=str(root), train_sequences=("00",), val_sequences=("01",),
+def config(root, out, model="occupancy", **kw):
+    base = dict(dataset=str(root), train_sequences=("00",), val_sequences=("01",),
                 steps=6, batch_size=2, warmup_steps=2, checkpoint_every=2, val_every=3, out=str(out), seed=3)
     base.update(kw)
-    return train.TrainConfig(**base)
+    return train.TrainConfig(model=train.recipe(model, "tiny"), **base)
 
 
 def fresh_occupancy_net():

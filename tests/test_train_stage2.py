@@ -2,7 +2,7 @@
 proposal files, model rebuild, configuration errors."""
 
 import math
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,12 +25,13 @@ def proposals(tmp_path_factory):
     return root
 
 
-def config(out, proposals, **kw):
-    base = dict(model="voxformer-s", dataset=str(SAMPLE), train_sequences=("00",), val_sequences=("00",),
-                proposals_dir=str(proposals), steps=3, batch_size=1, warmup_steps=1, checkpoint_every=1,
+def config(out, m_out, model="voxformer-s", options=None, **kw):
+    section = train.recipe(model, "tiny", m_out=str(m_out), options=options or {})
+    base = dict(dataset=str(SAMPLE), train_sequences=("00",), val_sequences=("00",),
+                steps=3, batch_size=1, warmup_steps=1, checkpoint_every=1,
                 val_every=100, seed=5, out=str(out))
     base.update(kw)
-    return train.TrainConfig.tiny(**base)
+    return train.TrainConfig(model=section, **base)
 
 
 @pytest.fixture(scope="module")
@@ -93,8 +94,12 @@ def test_stage2_checkpoint_rebuilds_the_model(full_run):
     state = torch.load(Path(cfg.out) / "model.pt", weights_only=True)
     assert state["step"] == 3 and "optimizer" not in state
     # the config as given, in one spelling, with the proposals recorded relative to the run (a sibling folder)
-    recorded = f"../{Path(cfg.proposals_dir).name}"
-    assert state["train_config"] == {**asdict(train.canonical_config(cfg)), "proposals_dir": recorded}
+    recorded = f"../{Path(cfg.model.m_out).name}"
+    canonical = asdict(train.canonical_config(cfg))
+    section = {"kind": "voxformer-s", **{k: v for k, v in canonical["model"].items() if k != "temporal"}, "m_out": recorded}
+    assert state["train_config"] == {**canonical, "model": section}
+    saved = train.config_from_record(state["train_config"], Path(cfg.out) / "model.pt")
+    assert train.canonical_config(saved) == train.canonical_config(cfg)
     assert state["kind"] == "voxformer-s" and state["model_config"] == asdict(VoxFormerConfig.tiny())
     model = pipeline.load_model(Path(cfg.out) / "model.pt")
     assert isinstance(model, VoxFormer) and model.config == VoxFormerConfig.tiny() and not model.training
@@ -103,7 +108,7 @@ def test_stage2_checkpoint_rebuilds_the_model(full_run):
         trained = full["model"][name].half().float() if name == "queries.table" else full["model"][name]
         assert torch.equal(tensor, trained), name
     # the validation in the history is the trained (float32) model's own score on the sample
-    frames = data.Stage2Frames(SAMPLE, ["00"], proposals_dir=cfg.proposals_dir, progress=False)
+    frames = data.Stage2Frames(SAMPLE, ["00"], proposals_dir=cfg.model.m_out, progress=False)
     direct = evaluation.evaluate(pipeline.load_model(Path(cfg.out) / "checkpoint.pt"), frames)
     val = [h["val"] for h in state["history"] if "val" in h][0]
     assert val["51.2"]["miou"] == pytest.approx(direct[51.2]["miou"]) and val["12.8"]["iou"] == pytest.approx(direct[12.8]["iou"])
@@ -111,13 +116,13 @@ def test_stage2_checkpoint_rebuilds_the_model(full_run):
 
 def test_class_weights_dataset_and_semantickitti(full_run):
     cfg, full = full_run
-    assert cfg.class_weights == "dataset"  # the tiny preset's choice
+    assert cfg.model.class_weights == "dataset"  # the tiny preset's choice
     frames = SemanticKittiSSC(SAMPLE, ["00"], depth_dir=None, images=False)
     counts = losses.frequencies_from_targets([frames[i]["target_1_2"] for i in range(len(frames))])
     assert torch.equal(full["class_weights"], losses.class_weights(counts))
     assert int((full["class_weights"] == 0).sum()) == int((counts == 0).sum()) > 0  # classes the sample lacks weigh 0
-    paper = train.TrainConfig.paper(model="voxformer-s", proposals_dir="unused")
-    assert paper.class_weights == "semantickitti"
+    paper = train.TrainConfig(model=train.recipe("voxformer-s", "paper", m_out="unused"))
+    assert paper.model.class_weights == "semantickitti"
     assert torch.equal(train.stage2_class_weights(paper, frames, "target"),
                        losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES))
 
@@ -128,8 +133,8 @@ def test_temporal_from_stage1_on_the_fly(proposals, tmp_path):
     assert item["images"].shape == (5, 370, 1220, 3) and item["frames"].tolist() == [5, 5, 5, 5, 2]
     # M_out computed here is the one the proposal files hold
     assert np.array_equal(item["m_out"], kitti.read_proposals(kitti.frame_path(proposals, "00", kitti.PROPOSALS, 5, ".bin")))
-    cfg = config(tmp_path, None, proposals_dir=None, stage1_checkpoint=str(STAGE1), model="voxformer-t", steps=1,
-                 val_sequences=(), class_weights="semantickitti")
+    cfg = config(tmp_path, STAGE1, model="voxformer-t", steps=1, val_sequences=())
+    cfg = replace(cfg, model=replace(cfg.model, class_weights="semantickitti"))
     state = train.train(cfg, progress=False, device="cpu")
     assert np.isfinite(state["history"][0]["loss"])
     assert torch.equal(state["class_weights"], losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES))
@@ -145,7 +150,7 @@ def test_an_ablation_trains_on_raw_depth_proposals_and_scores_with_them(tmp_path
     m_in = data.m_in_of(item)  # (256, 256, 32)
     pooled = m_in.reshape(128, 2, 128, 2, 16, 2).any(axis=(1, 3, 5))  # a 0.4 m voxel is occupied if any of its 8 is
     assert np.array_equal(kitti.read_proposals(written[1]), pooled) and pooled.sum() > 0
-    cfg = config(tmp_path / "run", root, steps=1, val_sequences=(), model_options={"n_self": 0})
+    cfg = config(tmp_path / "run", root, steps=1, val_sequences=(), options={"n_self": 0})
     train.train(cfg, progress=False, device="cpu")
     model = pipeline.load_model(tmp_path / "run" / "model.pt")
     assert model.config == VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "n_self": 0})
@@ -171,26 +176,56 @@ def test_stage2_loss_is_the_release_sum_by_hand():
     assert {k: round(float(v), 10) for k, v in parts.items()} == {k: round(v, 10) for k, v in expected.items()}
 
 
-@pytest.mark.parametrize("kw, message", [
-    (dict(model="voxformer-s"), "exactly one source of M_out"),
-    (dict(model="voxformer-t", proposals_dir="p", stage1_checkpoint="s"), "exactly one source of M_out"),
-    (dict(model="voxformer-s", proposals_dir="p", class_weights="uniform"), "class_weights must be one of"),
-    (dict(model="voxformer-s", proposals_dir="p", pretrained="r50.pth"), "only the paper preset"),
-    (dict(model="occupancy", proposals_dir="p"), r"\['proposals_dir'\] apply to VoxFormer only"),
-    (dict(model="occupancy", pretrained="r50.pth"), "pretrained weights are for VoxFormer"),
-    (dict(model="lmscnet", pos_weight=2.0), "pos_weight: the occupancy BCE's weight"),
-    (dict(model="voxformer-s", proposals_dir="p", pos_weight=2.0), "pos_weight applies to the occupancy network"),
-    (dict(model="occupancy", preset="huge"), "OccupancyConfig has no preset 'huge'"),
-    (dict(model="stage3"), "model must be one of"),
-    (dict(model="voxformer-s", proposals_dir="p", model_options={"n_slf": 0}), r"model_options .*'n_slf'"),
-    (dict(model="voxformer-s", proposals_dir="p", model_options={"proposals": "all"}), "proposals must be one of"),
+@pytest.mark.parametrize("kind, fields, message", [
+    ("voxformer-s", {}, "model.m_out: VoxFormer needs a source of M_out"),
+    ("voxformer-s", dict(m_out="p", class_weights="uniform"), "model.class_weights must be one of"),
+    ("voxformer-s", dict(m_out="p", pretrained="r50.pth"), "only the paper preset"),
+    ("voxformer-s", dict(m_out="p", options={"n_slf": 0}), r"model.options .*'n_slf'"),
+    ("voxformer-s", dict(m_out="p", options={"proposals": "all"}), "proposals must be one of"),
+    ("occupancy", dict(preset="huge"), "OccupancyConfig has no preset 'huge'"),
+    ("occupancy", dict(pos_weight=-1.0), "model.pos_weight must be a number > 0"),
+    ("stage3", {}, "model must be one of"),
 ])
-def test_config_errors_name_the_field(kw, message):
+def test_config_errors_name_the_field(kind, fields, message):
     with pytest.raises(ValueError, match=message):
-        train.check_config(train.TrainConfig(**{"preset": "tiny", **kw}))
+        train.check_config(train.TrainConfig(model=train.model_section(kind, **{"preset": "tiny", **fields})))
+
+
+@pytest.mark.parametrize("kind, field", [("occupancy", "m_out"), ("occupancy", "pretrained"), ("occupancy", "class_weights"),
+                                         ("lmscnet", "pos_weight"), ("lmscnet", "m_out"), ("voxformer-s", "pos_weight")])
+def test_a_setting_of_another_model_cannot_be_written(kind, field):
+    """Each model's section has only its own settings: the combinations that the flat config
+    had to refuse (M_out for stage 1, a BCE weight for a semantic model) do not exist."""
+    with pytest.raises(TypeError):
+        train.SECTIONS[kind](**{field: "x"})
+    with pytest.raises(train.ConfigError, match=f"model.{field} does not apply to model '{kind}'"):
+        train.model_section(kind, **{field: "x"})
+
+
+def test_a_train_config_of_the_flat_layout_is_read():
+    """Checkpoints written before the model sections hold one flat dict; it gives the same config."""
+    flat = {"model": "voxformer-t", "preset": "small", "dataset": "/d", "train_sequences": ("00",), "val_sequences": (),
+            "depth_dir": "depth", "steps": 10, "batch_size": 1, "lr": 1e-3, "weight_decay": 0.01, "grad_clip": 35.0,
+            "warmup_steps": 1, "min_lr_ratio": 1e-3, "pos_weight": None, "seed": 1, "checkpoint_every": 100,
+            "val_every": 500, "out": "/runs/t", "stage1_checkpoint": "/s1/model.pt", "proposals_dir": None,
+            "class_weights": "dataset", "pretrained": None, "model_options": {"n_self": 0}}
+    cfg = train.config_from_record(flat, "/runs/t/model.pt")
+    assert cfg.model == train.VoxFormerTraining(m_out="/s1/model.pt", temporal=True, preset="small",
+                                                options={"n_self": 0}, class_weights="dataset")
+    assert cfg.steps == 10 and cfg.out == "/runs/t"
 
 
 def test_cli_train_errors_are_messages(capsys):
     code = cli.main(["train", "--model", "voxformer-s", "--dataset", str(SAMPLE), "--train-sequences", "00"])
     err = capsys.readouterr().err
-    assert code == 2 and "exactly one source of M_out" in err and "Traceback" not in err
+    assert code == 2 and "needs one source of M_out: --stage1-checkpoint or --proposals" in err and "Traceback" not in err
+    base = ["train", "--dataset", str(SAMPLE), "--train-sequences", "00"]
+    for extra, message in [(["--model", "voxformer-s", "--proposals", "p", "--pos-weight", "2"],
+                            "--pos-weight does not apply to --model voxformer-s"),
+                           (["--model", "occupancy", "--stage1-checkpoint", str(STAGE1)],
+                            "--stage1-checkpoint / --proposals does not apply to --model occupancy"),
+                           (["--model", "voxformer-s", "--proposals", "p", "--stage1-checkpoint", str(STAGE1)],
+                            "give one source of M_out, --stage1-checkpoint or --proposals, not both")]:
+        assert cli.main(base + extra) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (extra, err)

@@ -334,8 +334,9 @@ def m_out_source(model: nn.Module, state: dict, path, stage1_checkpoint=None, pr
     """Where the trained `model` of the checkpoint `state` (read from `path`) gets its M_out,
     as `data.frames_for`'s keywords: {} for a model that reads M_in alone (LMSCNet*);
     else {"stage1": the occupancy network or None, "proposals_dir": a folder or None} from
-    the ones given, or from what it was trained with (its training config; a relative path
-    there is relative to the checkpoint's folder, `resolve_recorded_path`).
+    the ones given, or from what it was trained with (its training config's M_out source, a
+    stage-1 checkpoint or a folder of proposals; a relative path there is relative to the
+    checkpoint's folder, `resolve_recorded_path`).
 
     Raises:
         ValueError: a source given to a model that reads M_in; both given; neither given nor recorded.
@@ -349,12 +350,15 @@ def m_out_source(model: nn.Module, state: dict, path, stage1_checkpoint=None, pr
         raise ValueError(f"{path}: pass one source of M_out, stage1_checkpoint or proposals_dir, not both")
     if stage1_checkpoint is None and proposals_dir is None:
         trained = state.get("train_config", {})
-        stage1_checkpoint = resolve_recorded_path(trained.get("stage1_checkpoint"), path)
-        proposals_dir = resolve_recorded_path(trained.get("proposals_dir"), path)
-        if stage1_checkpoint is None and proposals_dir is None:
+        section = trained.get("model")
+        recorded = (section.get("m_out") if isinstance(section, dict)  # else the first, flat layout
+                    else trained.get("stage1_checkpoint") or trained.get("proposals_dir"))
+        source = resolve_recorded_path(recorded, path)
+        if source is None:
             raise ValueError(f"{path}: says nothing of its M_out source; pass the stage-1 checkpoint")
-        if stage1_checkpoint is not None and not stage1_checkpoint.is_file():
-            raise FileNotFoundError(f"{path}: the stage-1 checkpoint it was trained with, {stage1_checkpoint}, "
-                                    "is not there; pass --stage1-checkpoint")
+        if not source.exists():
+            raise FileNotFoundError(f"{path}: the M_out source it was trained with, {source}, is not there; pass "
+                                    "--stage1-checkpoint (or --proposals)")
+        stage1_checkpoint, proposals_dir = (None, source) if source.is_dir() else (source, None)
     stage1 = None if stage1_checkpoint is None else load_model(stage1_checkpoint, device, kind="occupancy")
     return {"stage1": stage1, "proposals_dir": proposals_dir}

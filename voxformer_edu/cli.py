@@ -14,12 +14,12 @@ from voxformer_edu.train import CLASS_WEIGHTS, ConfigError, TrainConfig
 
 __all__ = ["build_parser", "main"]
 
-# TrainConfig fields whose option is not --field-with-dashes
-_OPTIONS = {"proposals_dir": "--proposals", "train_sequences": "--train-sequences", "val_sequences": "--val-sequences"}
+# TrainConfig fields whose option is not --field-with-dashes (a field of the model section is "model.<field>")
+_OPTIONS = {"model.m_out": "--stage1-checkpoint / --proposals", "model": "--model"}
 
 
 def _option(field: str) -> str:
-    return _OPTIONS.get(field, "--" + field.replace("_", "-"))
+    return _OPTIONS.get(field, "--" + field.removeprefix("model.").replace("_", "-"))
 
 
 def _check_device(value: str | None) -> None:
@@ -61,21 +61,28 @@ def _train(args) -> int:
     if args.workers < 0:
         raise ValueError(f"--workers must be >= 0, got {args.workers}")
 
-    # The preset's config, then every option given on the command line.
+    # The model's section: the preset's recipe, then every model option given on the command line.
+    if args.stage1_checkpoint is not None and args.proposals is not None:
+        raise ValueError("give one source of M_out, --stage1-checkpoint or --proposals, not both")
+    model = {"m_out": args.stage1_checkpoint or args.proposals, "pos_weight": args.pos_weight,
+             "class_weights": args.class_weights, "pretrained": args.pretrained}
+    kind = args.model or "occupancy"
+    try:
+        section = train.recipe(kind, args.preset, **{k: v for k, v in model.items() if v is not None})
+    except ConfigError as exc:  # a model option the model does not have: name the option
+        raise ValueError(f"{_option(exc.field)} does not apply to --model {kind}") from None
+    if kind.startswith("voxformer") and section.m_out == "":
+        raise ValueError(f"--model {kind} needs one source of M_out: --stage1-checkpoint or --proposals")
+    # The trainer's settings: the paper's unless given.
     given = {
-        "model": args.model, "dataset": args.dataset, "train_sequences": tuple(args.train_sequences),
+        "dataset": args.dataset, "train_sequences": tuple(args.train_sequences),
         "val_sequences": None if args.val_sequences is None else tuple(args.val_sequences),
         "depth_dir": args.depth_dir, "steps": args.steps,
         "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay, "grad_clip": args.grad_clip,
-        "warmup_steps": args.warmup_steps, "pos_weight": args.pos_weight, "seed": args.seed,
+        "warmup_steps": args.warmup_steps, "seed": args.seed,
         "checkpoint_every": args.checkpoint_every, "val_every": args.val_every, "out": args.out,
-        "stage1_checkpoint": args.stage1_checkpoint, "proposals_dir": args.proposals,
-        "class_weights": args.class_weights, "pretrained": args.pretrained,
     }
-    # the tiny preset's recipe for "tiny", the paper's for the others; the model's size is `--preset` itself
-    # (a preset the model's config does not have is refused by check_config, never replaced)
-    recipe = train.TrainConfig.tiny if args.preset == "tiny" else train.TrainConfig.paper
-    cfg = recipe(**{k: v for k, v in given.items() if v is not None}, preset=args.preset)
+    cfg = train.TrainConfig(model=section, **{k: v for k, v in given.items() if v is not None})
     try:
         train.train(cfg, resume=args.resume, device=args.device, workers=args.workers, overwrite=args.overwrite)
     except ConfigError as exc:  # name the option, not the field
@@ -167,12 +174,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_synth)
 
     p = sub.add_parser("train", allow_abbrev=False, help="train a model on a SemanticKITTI-layout dataset (torchrun: several processes)",
-                       description="Train one of the models. Options left out take the preset's value (TrainConfig.tiny "
-                       "or TrainConfig.paper). Under torchrun every process runs this with DistributedDataParallel.")
+                       description="Train one of the models. Options left out take the preset's recipe "
+                       "(train.recipe) and the paper's optimiser (TrainConfig). Under torchrun every process runs this "
+                       "with DistributedDataParallel.")
     d = TrainConfig()
     p.add_argument("--model", default=None, choices=list(MODELS),
-                   help="; ".join(f"{m.kind}: {m.description}" for m in MODELS.values()) + f" ({d.model})")
-    p.add_argument("--preset", default=d.preset,
+                   help="; ".join(f"{m.kind}: {m.description}" for m in MODELS.values()) + f" ({d.model.kind})")
+    p.add_argument("--preset", default=d.model.preset,
                    help="model size: tiny or paper (or another preset of the model's config, e.g. small)")
     p.add_argument("--dataset", required=True, help="dataset root (ROOT/sequences/XX/...)")
     p.add_argument("--train-sequences", nargs="+", required=True, help="sequence ids to train on")

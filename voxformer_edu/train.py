@@ -18,11 +18,15 @@ from the pseudo point cloud alone, no image features), scored like stage 2.
 stage 1's occupancy M_out (128 x 128 x 16) with the release's loss, `losses.ssc_loss`
 (ce_ssc + sem_scal + geo_scal), against the target
 on the model's output grid: `target_1_2` (128 x 128 x 16) for `tiny`, the full
-256 x 256 x 32 target for `paper`. M_out comes either from a stage-1 model.pt run once per
-frame on M_in when training starts (`stage1_checkpoint`; kept in memory as packed bits), or
-from the packed-bit files that `export.predict_proposals` (`voxformer-edu predict` with
-a stage-1 checkpoint) writes once (`proposals_dir`). Validation is always on the benchmark grid 256 x 256 x 32
-(`VoxFormer.predict`), with the benchmark's scores per range (`evaluation`).
+256 x 256 x 32 target for `paper`. M_out comes from one source (`VoxFormerTraining.m_out`):
+a stage-1 model.pt run once per frame on M_in when training starts (kept in memory as
+packed bits), or the folder of packed-bit files that `export.predict_proposals`
+(`voxformer-edu predict` with a stage-1 checkpoint) writes once. Validation is always on
+the benchmark grid 256 x 256 x 32 (`VoxFormer.predict`), with the benchmark's scores per
+range (`evaluation`).
+
+Each model has its own section of the config (`OccupancyTraining`, `LMSCNetTraining`,
+`VoxFormerTraining`, made by `model_section`) with only the settings that apply to it.
 
 Several GPUs, several machines. Under torchrun (`distributed.setup_world`) each process
 runs on GPU LOCAL_RANK (or on the CPU) and `train` wraps the model in DistributedDataParallel, which averages the gradients of
@@ -64,11 +68,13 @@ confusion matrices summed. Without torchrun the same command trains in one proce
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import pickle
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -76,35 +82,132 @@ import torch.distributed as tdist
 from tqdm import tqdm
 
 from voxformer_edu import distributed, files, kitti, losses
-from voxformer_edu.checkpoint import (MODELS, _first_line, build_model, load_checkpoint, load_model, model_config,
+from voxformer_edu.checkpoint import (_first_line, build_model, load_checkpoint, load_model, model_config,
                                      portable_path, resolve_recorded_path, save_checkpoint)
 from voxformer_edu.data import M_OUT_BYTES, SemanticKittiSSC, frames_for, m_in_of, m_out_of
 from voxformer_edu.distributed import World
 from voxformer_edu.evaluation import evaluate, scalar_scores
 
-__all__ = ["TrainConfig", "CLASS_WEIGHTS", "ConfigError", "check_config", "configured_model", "canonical_config",
-           "recorded_config", "lr_at", "EpochSampler", "stage2_class_weights", "make_optimizer", "TrainingDiverged",
+__all__ = ["ModelTraining", "OccupancyTraining", "LMSCNetTraining", "VoxFormerTraining", "SECTIONS", "model_section",
+           "recipe", "TrainConfig", "CLASS_WEIGHTS", "ConfigError", "check_config", "configured_model", "canonical_config",
+           "recorded_config", "config_from_record", "lr_at", "EpochSampler", "stage2_class_weights", "make_optimizer", "TrainingDiverged",
            "train"]
 
 CLASS_WEIGHTS = ("semantickitti", "dataset")  # the sources of Eq. 6's class weights
 
 
+class ModelTraining:
+    """What to train: one section per model of `checkpoint.MODELS`, each with only the fields
+    that apply to it (`OccupancyTraining`, `LMSCNetTraining`, `VoxFormerTraining`), so that
+    a setting of one model cannot be given to another. The attributes below are what a
+    section without such a field reads as."""
+
+    kind: str  # the key of `checkpoint.MODELS` it trains
+    preset: str  # a preset classmethod of the model's config
+    options: dict  # fields of the preset's config to replace
+    pos_weight = None  # the occupancy BCE's weight of occupied voxels (`OccupancyTraining`)
+    class_weights = None  # Eq. 6's class weights (the semantic models)
+    m_out = None  # VoxFormer's source of M_out
+    pretrained = None  # VoxFormer's paper preset: local torchvision ResNet-50 weights
+
+    def model_config(self):
+        """The config of the model it trains: its preset's, with `options` replaced."""
+        config = model_config(self.kind, self.preset, self.pretrained)
+        if not isinstance(self.options, dict):
+            raise TypeError(f"a dict of model config fields is needed, got a {type(self.options).__name__}")
+        if "frame_offsets" in self.options:
+            raise ValueError("frame_offsets follow the model (voxformer-s or voxformer-t), not an option")
+        return replace(config, **self.options)
+
+
+@dataclass
+class OccupancyTraining(ModelTraining):
+    """Stage 1, Θ_occ (`occupancy.OccupancyNet`): M_in -> the occupancy of the 1:2 target,
+    trained with `losses.occupancy_bce_loss`."""
+
+    preset: str = "tiny"  # a preset classmethod of `OccupancyConfig` ("tiny", "paper")
+    options: dict = field(default_factory=dict)  # fields of the preset's config to replace
+    pos_weight: float | None = None  # weight of occupied voxels in the BCE (None: 1)
+    kind: ClassVar[str] = "occupancy"
+
+
+@dataclass
+class LMSCNetTraining(ModelTraining):
+    """The LMSCNet* baseline (`occupancy.LMSCNet`): M_in -> 20 classes, trained with stage 2's loss."""
+
+    preset: str = "tiny"  # a preset classmethod of `LMSCNetConfig` ("tiny", "paper")
+    options: dict = field(default_factory=dict)  # fields of the preset's config to replace
+    class_weights: str = "semantickitti"  # Eq. 6's w_c from "semantickitti" or "dataset" (see `TrainConfig`)
+    kind: ClassVar[str] = "lmscnet"
+
+
+@dataclass
+class VoxFormerTraining(ModelTraining):
+    """VoxFormer-S, or VoxFormer-T with `temporal` (`model.VoxFormer`): the images and stage 1's
+    M_out -> 20 classes, trained with `losses.ssc_loss`."""
+
+    m_out: str = ""  # where M_out comes from: a stage-1 model.pt (run once per frame when training starts) or
+    # the root of `export.predict_proposals`' files (sequences/XX/proposals/NNNNNN.bin)
+    temporal: bool = False  # VoxFormer-T: the current image and 4 earlier ones (`model.OFFSETS_T`)
+    preset: str = "tiny"  # a preset classmethod of `VoxFormerConfig` ("tiny", "small", "lite0", "paper")
+    options: dict = field(default_factory=dict)  # fields of the preset's config to replace, e.g. {"n_self": 0}
+    class_weights: str = "semantickitti"  # Eq. 6's w_c from "semantickitti" or "dataset" (see `TrainConfig`)
+    pretrained: str | None = None  # paper preset: local torchvision ResNet-50 weights (.pth)
+
+    @property
+    def kind(self) -> str:
+        """"voxformer-t" with `temporal`, else "voxformer-s"."""
+        return "voxformer-t" if self.temporal else "voxformer-s"
+
+
+SECTIONS = {"occupancy": OccupancyTraining, "lmscnet": LMSCNetTraining, "voxformer-s": VoxFormerTraining,
+            "voxformer-t": VoxFormerTraining}  # the section of each model
+
+
+def model_section(kind: str, **fields) -> ModelTraining:
+    """The section that trains model `kind` (a key of `checkpoint.MODELS`) with `fields`.
+
+    Raises:
+        ConfigError: an unknown kind, or a field the model does not have (it names both).
+    """
+    if kind not in SECTIONS:
+        raise ConfigError("model", f"TrainConfig.model must be one of {list(SECTIONS)}, got {kind!r}")
+    section = SECTIONS[kind]
+    if kind.startswith("voxformer"):
+        fields = {**fields, "temporal": kind == "voxformer-t"}
+    names = {f.name for f in dataclasses.fields(section)}
+    extra = sorted(set(fields) - names)
+    if extra:
+        raise ConfigError(f"model.{extra[0]}", f"TrainConfig.model.{extra[0]} does not apply to model {kind!r} "
+                                               f"(its settings: {', '.join(sorted(names - {'temporal'}))})")
+    return section(**fields)
+
+
+def recipe(kind: str, preset: str, **fields) -> ModelTraining:
+    """The section that trains `kind` at `preset` with the recipe of that size: Eq. 6's
+    class weights (where the model has them) counted from the training targets ("dataset")
+    for the tiny preset and taken from SemanticKITTI's table ("semantickitti") for the
+    others, unless `fields` give them (see `TrainConfig`)."""
+    if kind in SECTIONS and "class_weights" in {f.name for f in dataclasses.fields(SECTIONS[kind])}:
+        fields.setdefault("class_weights", "dataset" if preset == "tiny" else "semantickitti")
+    return model_section(kind, preset=preset, **fields)
+
+
 @dataclass
 class TrainConfig:
-    """What to train on and how; the model's own shape lives in its stage's config.
+    """What to train, on what, and how; the model's own shape lives in its stage's config.
 
-    The defaults are the paper's optimiser and schedule. The presets `paper()` and
-    `tiny()` differ in the model size and in the semantic models' class weights (Eq. 6): `paper`
-    uses "semantickitti", the voxel counts of SemanticKITTI's training split that
-    the release hard-codes (`losses.SEMANTIC_KITTI_FREQUENCIES`): on that dataset they are
-    the training targets' own frequencies, and counting them again would read every label
-    file first. `tiny` uses "dataset", the counts of the training targets at the output
-    grid (`losses.frequencies_from_targets`): the tiny model trains on the synthetic scenes
-    of `synth` and the bundled sample, whose class mix is not KITTI's.
+    `model` is the section of the model to train (`model_section`). The other fields
+    default to the paper's optimiser and schedule. Eq. 6's class weights of the semantic
+    models: "semantickitti" uses the voxel counts of SemanticKITTI's training split that the
+    release hard-codes (`losses.SEMANTIC_KITTI_FREQUENCIES`): on that dataset they are the
+    training targets' own frequencies, and counting them again would read every label file
+    first. "dataset" counts the training targets at the output grid
+    (`losses.frequencies_from_targets`), what the tiny and CPU presets use: they train on
+    the synthetic scenes of `synth` and the bundled sample, whose class mix is not KITTI's.
     """
 
-    model: str = "occupancy"  # what to train, a key of checkpoint.MODELS: occupancy, lmscnet, voxformer-s, voxformer-t
-    preset: str = "tiny"  # model size: a preset classmethod of the model's config ("tiny", "paper", ...)
+    model: ModelTraining = field(default_factory=OccupancyTraining)  # what to train (`model_section`)
     dataset: str = "data"  # SemanticKITTI-layout root
     train_sequences: tuple[str, ...] = ("00",)  # sequences to train on
     val_sequences: tuple[str, ...] = ()  # sequences to validate on (none: no validation)
@@ -116,27 +219,10 @@ class TrainConfig:
     grad_clip: float = 35.0  # max gradient norm (the release's value)
     warmup_steps: int = 500  # linear warm-up from lr/3 to lr, then cosine down to lr * min_lr_ratio
     min_lr_ratio: float = 1e-3  # final learning rate as a fraction of lr
-    pos_weight: float | None = None  # occupancy: weight of occupied voxels in the BCE (None: 1)
     seed: int = 0  # seeds the model's initialisation, the batch order and dropout
     checkpoint_every: int = 100  # steps between checkpoints
     val_every: int = 500  # steps between validations (also at the end)
     out: str = "checkpoints/run"  # folder of checkpoint.pt and the final model.pt
-    stage1_checkpoint: str | None = None  # VoxFormer: occupancy model.pt giving M_out from M_in (or proposals_dir)
-    proposals_dir: str | None = None  # VoxFormer: root of sequences/XX/proposals/NNNNNN.bin (or stage1_checkpoint)
-    class_weights: str = "semantickitti"  # semantic models: Eq. 6's w_c from "semantickitti" or "dataset" (see above)
-    pretrained: str | None = None  # VoxFormer, paper preset: local torchvision ResNet-50 weights (.pth)
-    model_options: dict = field(default_factory=dict)  # fields of the preset's model config to replace, e.g.
-    # {"n_self": 0} or {"proposals": "random"} for the ablations (benchmarks/ablate.py)
-
-    @classmethod
-    def paper(cls, **overrides) -> "TrainConfig":
-        """The paper's models and recipe; stage 2 weighs classes by SemanticKITTI's table."""
-        return cls(**{"preset": "paper", "class_weights": "semantickitti", **overrides})
-
-    @classmethod
-    def tiny(cls, **overrides) -> "TrainConfig":
-        """The tiny models (CPU-sized); stage 2 weighs classes by the training targets."""
-        return cls(**{"preset": "tiny", "class_weights": "dataset", **overrides})
 
 
 class ConfigError(ValueError):
@@ -149,9 +235,10 @@ class ConfigError(ValueError):
         self.field = field
 
 
-def _check_number(cfg: TrainConfig, name: str, low: float, strict: bool, integer: bool = False,
-                  infinite: bool = False, high: float | None = None, hint: str = "") -> None:
+def _check_number(cfg, name: str, low: float, strict: bool, integer: bool = False,
+                  infinite: bool = False, high: float | None = None, hint: str = "", prefix: str = "") -> None:
     value = getattr(cfg, name)
+    name = prefix + name
     kind = "an integer" if integer else "a number"
     is_number = isinstance(value, int) if integer else isinstance(value, (int, float))
     ok = is_number and not isinstance(value, bool) and not math.isnan(value)
@@ -165,22 +252,30 @@ def _check_number(cfg: TrainConfig, name: str, low: float, strict: bool, integer
 def check_config(cfg: TrainConfig) -> None:
     """Errors that would otherwise surface late (after the data is prepared), or never (a
     setting that trains silently wrong: a negative gradient clip ascends the loss, a NaN
-    one writes NaN weights), by field (`ConfigError`)."""
-    if cfg.model not in MODELS:
-        raise ConfigError("model", f"TrainConfig.model must be one of {list(MODELS)}, got {cfg.model!r}")
-    if cfg.class_weights not in CLASS_WEIGHTS:
-        raise ConfigError("class_weights",
-                          f"TrainConfig.class_weights must be one of {CLASS_WEIGHTS}, got {cfg.class_weights!r}")
+    one writes NaN weights), by field (`ConfigError`; a field of the model section is
+    named "model.<field>")."""
+    section = cfg.model
+    if not isinstance(section, ModelTraining):
+        raise ConfigError("model", f"TrainConfig.model must be a model section (`train.model_section`), "
+                                   f"got {section!r}")
+    if section.class_weights is not None and section.class_weights not in CLASS_WEIGHTS:
+        raise ConfigError("model.class_weights", f"TrainConfig.model.class_weights must be one of {CLASS_WEIGHTS}, "
+                                                 f"got {section.class_weights!r}")
     try:
-        model_config(cfg.model, cfg.preset, cfg.pretrained)  # the preset exists (and takes `pretrained`)
+        model_config(section.kind, section.preset, section.pretrained)  # the preset exists (and takes `pretrained`)
     except ValueError as exc:
         name = "pretrained" if "pretrained" in str(exc) else "preset"
-        raise ConfigError(name, f"TrainConfig.{name}: {exc}") from None
+        raise ConfigError(f"model.{name}", f"TrainConfig.model.{name}: {exc}") from None
     try:
-        configured_model(cfg).check()  # the options name fields of the model's config, consistently
+        section.model_config().check()  # the options name fields of the model's config, consistently
     except (TypeError, ValueError) as exc:
-        raise ConfigError("model_options", f"TrainConfig.model_options {cfg.model_options}: {_first_line(exc)}") \
+        raise ConfigError("model.options", f"TrainConfig.model.options {section.options}: {_first_line(exc)}") \
             from None
+    if section.pos_weight is not None:
+        _check_number(section, "pos_weight", 0, strict=True, prefix="model.")
+    if section.m_out is not None and not section.m_out:
+        raise ConfigError("model.m_out", "TrainConfig.model.m_out: VoxFormer needs a source of M_out, a stage-1 "
+                                         "checkpoint or a folder of proposals")
     for name in ("steps", "batch_size", "checkpoint_every", "val_every"):
         _check_number(cfg, name, 1, strict=False, integer=True)
     for name in ("warmup_steps", "seed"):
@@ -189,8 +284,6 @@ def check_config(cfg: TrainConfig) -> None:
     _check_number(cfg, "weight_decay", 0, strict=False)
     _check_number(cfg, "min_lr_ratio", 0, strict=False, high=1)
     _check_number(cfg, "grad_clip", 0, strict=True, infinite=True, hint=" (inf: no clipping)")
-    if cfg.pos_weight is not None:
-        _check_number(cfg, "pos_weight", 0, strict=True)
     for name in ("train_sequences", "val_sequences"):
         try:
             kitti.sequence_names(getattr(cfg, name))
@@ -198,65 +291,67 @@ def check_config(cfg: TrainConfig) -> None:
             raise ConfigError(name, f"TrainConfig.{name}: {exc}") from None
     if not cfg.train_sequences:
         raise ConfigError("train_sequences", "TrainConfig.train_sequences: no sequence to train on")
-    row = MODELS[cfg.model]
-    if row.stage == 1:
-        extra = [name for name in ("stage1_checkpoint", "proposals_dir") if getattr(cfg, name) is not None]
-        if extra:
-            raise ConfigError(extra[0],
-                              f"TrainConfig: {extra} apply to VoxFormer only (model {cfg.model!r} reads M_in)")
-        if row.semantic and cfg.pos_weight is not None:
-            raise ConfigError("pos_weight", "TrainConfig.pos_weight: the occupancy BCE's weight; LMSCNet* trains "
-                                            "with stage 2's loss")
-        return
-    if cfg.pos_weight is not None:
-        raise ConfigError("pos_weight", "TrainConfig.pos_weight applies to the occupancy network only")
-    if (cfg.stage1_checkpoint is None) == (cfg.proposals_dir is None):
-        raise ConfigError("stage1_checkpoint", "TrainConfig: VoxFormer needs exactly one source of M_out, "
-                                               "stage1_checkpoint or proposals_dir")
 
 
-_PATHS = ("dataset", "out", "stage1_checkpoint", "proposals_dir", "pretrained")  # the fields that name files
+def _absolute(path: str | None) -> str | None:
+    return None if path is None else str(Path(path).resolve())
 
 
 def configured_model(cfg: TrainConfig):
-    """The config of the model `cfg` trains: its preset's, with `cfg.model_options` replaced."""
-    config = model_config(cfg.model, cfg.preset, cfg.pretrained)
-    if not isinstance(cfg.model_options, dict):
-        raise TypeError(f"a dict of model config fields is needed, got a {type(cfg.model_options).__name__}")
-    if "frame_offsets" in cfg.model_options:
-        raise ValueError("frame_offsets follow the model (voxformer-s or voxformer-t), not an option")
-    return replace(config, **cfg.model_options)
+    """The config of the model `cfg` trains (`ModelTraining.model_config`)."""
+    return cfg.model.model_config()
 
 
 def canonical_config(cfg: TrainConfig) -> TrainConfig:
     """`cfg` with one spelling for each value: sequence ids as folder names ("0" and "00"
     are "00") and paths absolute, so that a resumed run given a relative path or sequence
     "8" is the same run."""
-    paths = {k: None if getattr(cfg, k) is None else str(Path(getattr(cfg, k)).resolve()) for k in _PATHS}
-    return replace(cfg, train_sequences=tuple(kitti.sequence_names(cfg.train_sequences)),
-                   val_sequences=tuple(kitti.sequence_names(cfg.val_sequences)), **paths)
+    section = cfg.model
+    paths = {name: _absolute(getattr(section, name)) for name in ("m_out", "pretrained")
+             if name in {f.name for f in dataclasses.fields(section)}}
+    return replace(cfg, model=replace(section, **paths), dataset=_absolute(cfg.dataset), out=_absolute(cfg.out),
+                   train_sequences=tuple(kitti.sequence_names(cfg.train_sequences)),
+                   val_sequences=tuple(kitti.sequence_names(cfg.val_sequences)))
 
 
 def recorded_config(cfg: TrainConfig) -> dict:
-    """The training config as a checkpoint in `cfg.out` stores it: the canonical config,
-    with the stage-1 checkpoint and proposals as `checkpoint.portable_path`s, so that
-    `predict` and `evaluate` find them from any working directory."""
+    """The training config as a checkpoint in `cfg.out` stores it: the canonical config as
+    plain values, the model section with its "kind", and M_out's source as a
+    `checkpoint.portable_path`, so that `predict` and `evaluate` find it from any working
+    directory."""
     values = asdict(cfg)
-    for name in ("stage1_checkpoint", "proposals_dir"):
-        if values[name] is not None:
-            values[name] = portable_path(values[name], cfg.out)
+    values["model"] = {"kind": cfg.model.kind, **values["model"]}
+    values["model"].pop("temporal", None)  # the kind says it
+    if cfg.model.m_out is not None:
+        values["model"]["m_out"] = portable_path(cfg.model.m_out, cfg.out)
     return values
+
+
+_FLAT_MODEL_FIELDS = ("preset", "model_options", "pos_weight", "class_weights", "pretrained", "stage1_checkpoint",
+                      "proposals_dir")  # the model's settings in a train_config of the first layout (one flat dict)
+
+
+def config_from_record(values: dict, path) -> TrainConfig:
+    """The `TrainConfig` of a checkpoint's "train_config" (`recorded_config`; the first,
+    flat layout is read too), paths resolved against the checkpoint's folder."""
+    values = dict(values)
+    model = values.pop("model")
+    if isinstance(model, str):  # the flat layout: the model's settings beside the trainer's
+        flat = {k: values.pop(k) for k in _FLAT_MODEL_FIELDS if k in values}
+        flat.update(options=flat.pop("model_options", {}), m_out=flat.get("stage1_checkpoint") or flat.get("proposals_dir"))
+        names = {f.name for f in dataclasses.fields(SECTIONS[model])} - {"temporal"}
+        model = {"kind": model, **{k: v for k, v in flat.items() if k in names}}
+    model = dict(model)
+    if model.get("m_out") is not None:
+        model["m_out"] = str(resolve_recorded_path(model["m_out"], path))
+    return TrainConfig(model=model_section(model.pop("kind"), **model), **values)
 
 
 def _saved_config(state: dict, path: Path) -> TrainConfig:
     """The canonical config of a checkpoint's training (paths resolved against its folder)."""
     try:
-        values = dict(state["train_config"])
-        for name in ("stage1_checkpoint", "proposals_dir"):
-            if values.get(name) is not None:
-                values[name] = str(resolve_recorded_path(values[name], path))
-        return canonical_config(TrainConfig(**values))
-    except (TypeError, ValueError) as exc:
+        return canonical_config(config_from_record(state["train_config"], path))
+    except (TypeError, ValueError, KeyError) as exc:
         raise ValueError(f"{path}: its train_config is not one of this version ({exc})") from None
 
 
@@ -299,7 +394,7 @@ class EpochSampler(torch.utils.data.Sampler):
 
 
 def stage2_class_weights(cfg: TrainConfig, frames: SemanticKittiSSC, key: str, world: World | None = None) -> torch.Tensor:
-    """Eq. 6's class weights w_c for `cfg.class_weights` (see `TrainConfig`).
+    """Eq. 6's class weights w_c for `cfg.model.class_weights` (see `TrainConfig`).
 
     Args:
         cfg: the run's configuration.
@@ -310,7 +405,7 @@ def stage2_class_weights(cfg: TrainConfig, frames: SemanticKittiSSC, key: str, w
     Returns:
         float32 tensor (20,).
     """
-    if cfg.class_weights == "semantickitti":
+    if cfg.model.class_weights == "semantickitti":
         return losses.class_weights(losses.SEMANTIC_KITTI_FREQUENCIES)
     world = world or World()
     counts = losses.frequencies_from_targets(frames[i][key] for i in range(world.rank, len(frames), world.size))
@@ -339,7 +434,7 @@ class TrainingDiverged(ValueError):
 
 def train(cfg: TrainConfig, resume: bool = False, stop_at: int | None = None, progress: bool = True,
           device: str | None = None, workers: int = 0, overwrite: bool = False) -> dict:
-    """Train `cfg.model`; return the last checkpoint's training state and "model", its state dict.
+    """Train the model of `cfg.model`; return the last checkpoint's training state and "model", its state dict.
 
     Under torchrun every process calls this (see the module docstring); each returns its
     own replica's state, identical on every rank.
@@ -455,12 +550,12 @@ def _setup(cfg: TrainConfig, world: World, resume: bool, progress: bool, workers
     # 1. The model and its optimiser.
     torch.manual_seed(cfg.seed)
     try:
-        net = build_model(cfg.model, configured_model(cfg)).to(device)
+        net = build_model(cfg.model.kind, configured_model(cfg)).to(device)
     except (pickle.UnpicklingError, EOFError, RuntimeError, AttributeError, TypeError, ValueError) as exc:
-        if cfg.pretrained is None:
+        if cfg.model.pretrained is None:
             raise
-        raise ConfigError("pretrained", f"TrainConfig.pretrained {cfg.pretrained}: not torchvision ResNet-50 "
-                                        f"weights ({_first_line(exc)})") from None
+        raise ConfigError("model.pretrained", f"TrainConfig.model.pretrained {cfg.model.pretrained}: not torchvision "
+                                              f"ResNet-50 weights ({_first_line(exc)})") from None
     if world.rank > 0:  # rank 0 keeps a single process's stream; the others draw their own dropout
         torch.manual_seed(cfg.seed + 1_000_003 * world.rank)
     optimizer = make_optimizer(net, cfg)
@@ -486,14 +581,15 @@ def _setup(cfg: TrainConfig, world: World, resume: bool, progress: bool, workers
         step, samples, history = state["step"], state["samples"], list(state["history"])
 
     # 2. The data, as the model reads it (`protocol`): M_in; or the images and M_out.
-    stage1 = load_model(cfg.stage1_checkpoint, device, kind="occupancy") if cfg.stage1_checkpoint else None
+    m_out = cfg.model.m_out  # a folder of proposals, or a stage-1 checkpoint run here once per frame
+    stage1 = None if m_out is None or Path(m_out).is_dir() else load_model(m_out, device, kind="occupancy")
 
     def frames(sequences, key):
         source = {}
         if stage1 is not None:
             source = {"m_out": _shared_m_out(stage1, cfg, sequences, world, progress)}
-        elif cfg.proposals_dir is not None:
-            source = {"proposals_dir": cfg.proposals_dir}
+        elif m_out is not None:
+            source = {"proposals_dir": m_out}
         return frames_for(net, cfg.dataset, sequences, keys=(key,), depth_dir=cfg.depth_dir, progress=progress,
                           **source)
 
@@ -529,7 +625,7 @@ def _step(run: _Run) -> None:
         group["lr"] = lr_at(run.step, cfg)
     target = batch[net.target_key].to(device, non_blocking=True)
     logits = run.model(*net.inputs_of(batch))
-    parts = net.loss(logits, target, run.weights, cfg.pos_weight)
+    parts = net.loss(logits, target, run.weights, cfg.model.pos_weight)
     run.optimizer.zero_grad(set_to_none=True)
     parts["loss"].backward()
     norm = float(torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip))  # the same on every rank
@@ -558,7 +654,7 @@ def _train(cfg: TrainConfig, world: World, resume: bool, stop_at: int | None, pr
     run, state = _setup(cfg, world, resume, progress, workers)
     saved = state["step"] if state is not None else None  # the step of the last checkpoint written
     run.model.train()
-    with tqdm(total=cfg.steps, initial=run.step, desc=cfg.model, unit="step", disable=not progress) as bar:
+    with tqdm(total=cfg.steps, initial=run.step, desc=cfg.model.kind, unit="step", disable=not progress) as bar:
         t0, start = time.perf_counter(), run.step
         last = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
         payload = None
