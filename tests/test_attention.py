@@ -225,13 +225,13 @@ def randomise(module, seed=0):
     return module
 
 
-def cross_inputs(points, T=1, B=1, d=8, seed=0, levels=(FEAT_HW,)):
+def cross_inputs(points, T=1, B=1, d=8, seed=0, feature_hw=FEAT_HW):
     g = torch.Generator().manual_seed(seed)
     Np = points.shape[-2]
     points = points.expand(B, Np, 3)
     query = torch.randn(B, Np, d, generator=g, dtype=torch.float64)
     pos = torch.randn(B, Np, d, generator=g, dtype=torch.float64)
-    features = [torch.randn(B, T, d, h, w, generator=g, dtype=torch.float64) for h, w in levels]
+    features = torch.randn(B, T, d, *feature_hw, generator=g, dtype=torch.float64)
     return query, pos, points, features
 
 
@@ -251,8 +251,8 @@ def test_cross_attention_samples_at_the_projected_voxel_centre():
     # this ramp returns the sampled position in feature-map pixels.
     Hf, Wf = FEAT_HW
     rows, cols = torch.meshgrid(torch.arange(Hf, dtype=torch.float64), torch.arange(Wf, dtype=torch.float64), indexing="ij")
-    features = [torch.stack([cols, rows])[None, None]]  # (1, 1, 2, Hf, Wf)
-    attn = attention.DeformableCrossAttention(d=2, heads=1, levels=1, points=1).double()
+    features = torch.stack([cols, rows])[None, None]  # (1, 1, 2, Hf, Wf)
+    attn = attention.DeformableCrossAttention(d=2, heads=1, points=1).double()
     with torch.no_grad():
         for proj in (attn.value_proj, attn.output_proj):
             proj.weight.copy_(torch.eye(2))
@@ -268,16 +268,15 @@ def test_cross_attention_samples_at_the_projected_voxel_centre():
 
 
 def test_ring_initialisation():
-    M, L, P = 4, 2, 3
-    attn = attention.DeformableCrossAttention(d=16, heads=M, levels=L, points=P)
-    ring = attn.sampling_offsets.bias.detach().view(M, L, P, 2)  # feature-map pixels
+    M, P = 4, 3
+    attn = attention.DeformableCrossAttention(d=16, heads=M, points=P)
+    ring = attn.sampling_offsets.bias.detach().view(M, P, 2)  # feature-map pixels
     for h in range(M):
         for i in range(P):
             angle = 2 * math.pi * h / M
             expected = torch.tensor([(i + 1) * math.cos(angle), (i + 1) * math.sin(angle)])
-            torch.testing.assert_close(ring[h, 0, i], expected)
-            torch.testing.assert_close(ring[h, 1, i], expected)
-    torch.testing.assert_close(ring[1, 0, 2], torch.tensor([0.0, 3.0]))  # head 1 looks along +y
+            torch.testing.assert_close(ring[h, i], expected)
+    torch.testing.assert_close(ring[1, 2], torch.tensor([0.0, 3.0]))  # head 1 looks along +y
     assert attn.sampling_offsets.weight.abs().max() == 0
     assert attn.attention_weights.weight.abs().max() == 0 and attn.attention_weights.bias.abs().max() == 0  # uniform
     assert attn.value_proj.bias.abs().max() == 0 and attn.output_proj.bias.abs().max() == 0
@@ -299,10 +298,10 @@ def test_cross_attention_average_over_hit_views():
     _, hit = Camera(P2, Tr, l2f, IMAGE_HW).project(points)
     assert hit[0].T.tolist() == [[True, True], [True, True], [True, False], [False, True], [False, False], [False, False]]
 
-    attn = randomise(attention.DeformableCrossAttention(d=8, heads=2, levels=1, points=3).double())
+    attn = randomise(attention.DeformableCrossAttention(d=8, heads=2, points=3).double())
     query, pos, points, features = cross_inputs(points, T=2)
     both = attn(query, pos, points, features, Camera(P2, Tr, l2f, IMAGE_HW))
-    single = [attn(query, pos, points, [features[0][:, [t]]], Camera(P2, Tr, l2f[:, [t]], IMAGE_HW)) for t in (0, 1)]
+    single = [attn(query, pos, points, features[:, [t]], Camera(P2, Tr, l2f[:, [t]], IMAGE_HW)) for t in (0, 1)]
     torch.testing.assert_close(both[0, :2], (single[0][0, :2] + single[1][0, :2]) / 2, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(both[0, 2], single[0][0, 2], rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(both[0, 3], single[1][0, 3], rtol=1e-12, atol=1e-12)
@@ -313,13 +312,13 @@ def test_cross_attention_average_over_hit_views():
 def test_cross_attention_hand_value_of_eq4():
     # Constant feature maps c_t, identity projections, no offsets: DA in frame t is c_t,
     # so Eq. 4 gives the mean of c_t over the frames the point falls in.
-    attn = attention.DeformableCrossAttention(d=2, heads=1, levels=1, points=2).double()
+    attn = attention.DeformableCrossAttention(d=2, heads=1, points=2).double()
     with torch.no_grad():
         attn.sampling_offsets.bias.zero_()
         for proj in (attn.value_proj, attn.output_proj):
             proj.weight.copy_(torch.eye(2))
     c = torch.tensor([[1.0, -1.0], [3.0, 5.0], [8.0, 0.0]], dtype=torch.float64)  # (T, d)
-    features = [c[None, :, :, None, None].expand(1, 3, 2, *FEAT_HW)]
+    features = c[None, :, :, None, None].expand(1, 3, 2, *FEAT_HW)  # (B, T, d, Hf, Wf)
     points = torch.tensor([[[10.0, 0.0, 0.0], [10.0, -10.0, 0.0]]], dtype=torch.float64)
     l2f = torch.stack([torch.eye(4, dtype=torch.float64), shift(6.0), shift(5.0)])[None]  # point 1 is seen by frame 0 only
     P2, Tr = camera()
@@ -337,11 +336,11 @@ def test_cross_attention_padding():
     points = (low + (high - low) * torch.rand(5, 3, generator=g)).to(torch.float64)[None].repeat(2, 1, 1)  # (2, 5, 3)
     query, pos, _, features = cross_inputs(points, T=2, B=2, seed=6)
     mask = torch.tensor([[True] * 5, [True] * 3 + [False] * 2])
-    attn = randomise(attention.DeformableCrossAttention(d=8, heads=2, levels=1, points=2).double(), seed=7)
+    attn = randomise(attention.DeformableCrossAttention(d=8, heads=2, points=2).double(), seed=7)
     out = attn(query, pos, points, features, Camera(P2, Tr, l2f, IMAGE_HW), mask)
     assert out[1, 3:].abs().max() == 0.0
     for b, n in enumerate(counts):  # each sample alone, unpadded
-        alone = attn(query[[b], :n], pos[[b], :n], points[[b], :n], [features[0][[b]]], Camera(P2[[b]], Tr[[b]], l2f[[b]], IMAGE_HW))
+        alone = attn(query[[b], :n], pos[[b], :n], points[[b], :n], features[[b]], Camera(P2[[b]], Tr[[b]], l2f[[b]], IMAGE_HW))
         torch.testing.assert_close(out[b, :n], alone[0], rtol=1e-12, atol=1e-12)
     # Whatever the padding holds changes nothing.
     query2, points2 = query.clone(), points.clone()
@@ -350,14 +349,14 @@ def test_cross_attention_padding():
     torch.testing.assert_close(attn(query2, pos, points2, features, Camera(P2, Tr, l2f, IMAGE_HW), mask), out, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("B, T, levels", [(1, 1, (FEAT_HW,)), (2, 3, (FEAT_HW,)), (2, 2, ((8, 16), FEAT_HW))])
-def test_cross_attention_shapes_and_gradients(B, T, levels):
+@pytest.mark.parametrize("B, T, feature_hw", [(1, 1, FEAT_HW), (2, 3, FEAT_HW), (2, 2, (8, 16))])
+def test_cross_attention_shapes_and_gradients(B, T, feature_hw):
     points = torch.tensor([[10.0, 0.0, 0.0], [15.0, 2.0, 0.5], [-3.0, 0.0, 0.0]], dtype=torch.float64)[None]
-    query, pos, points, features = cross_inputs(points, T=T, B=B, levels=levels)
-    attn = attention.DeformableCrossAttention(d=8, heads=2, levels=len(levels), points=3)
+    query, pos, points, features = cross_inputs(points, T=T, B=B, feature_hw=feature_hw)
+    attn = attention.DeformableCrossAttention(d=8, heads=2, points=3)
     P2, Tr = camera(B)
     l2f = torch.eye(4, dtype=torch.float64).expand(B, T, 4, 4)
-    out = attn(query.float(), pos.float(), points, [f.float().requires_grad_() for f in features], Camera(P2, Tr, l2f, IMAGE_HW))
+    out = attn(query.float(), pos.float(), points, features.float().requires_grad_(), Camera(P2, Tr, l2f, IMAGE_HW))
     assert out.shape == (B, 3, 8) and out.dtype == torch.float32
     out.square().sum().backward()
     for name, p in attn.named_parameters():
@@ -368,8 +367,11 @@ def test_cross_attention_rejects_bad_features():
     attn = attention.DeformableCrossAttention(d=8, heads=2)
     query, pos, points, features = cross_inputs(torch.zeros(1, 3, 3, dtype=torch.float64), T=2)
     P2, Tr = camera()
-    with pytest.raises(ValueError, match="T=1"):
-        attn(query, pos, points, features, Camera(P2, Tr, torch.eye(4, dtype=torch.float64)[None, None], IMAGE_HW))
+    one_frame = Camera(P2, Tr, torch.eye(4, dtype=torch.float64)[None, None], IMAGE_HW)
+    with pytest.raises(ValueError, match=r"features must be one Tensor \(B=1, T=1, d=8, Hf, Wf\), got \(1, 2, 8, 4, 8\)"):
+        attn(query, pos, points, features, one_frame)
+    with pytest.raises(ValueError, match="features must be one Tensor .*, got a list"):
+        attn(query, pos, points, [features[:, :1]], one_frame)  # a list of levels: the model has one map
 
 
 # ----------------------------------------------------------------------------------------
@@ -449,12 +451,12 @@ def test_self_attention_initialisation():
 def test_cross_attention_layer():
     torch.manual_seed(0)
     points = torch.tensor([[10.0, 0.0, 0.0], [-10.0, 0.0, 0.0], [12.0, 1.0, 0.0]])[None]
-    layer = attention.CrossAttentionLayer(d=8, heads=2, levels=1, points=2, ffn_dim=16, dropout=0.1).eval()
+    layer = attention.CrossAttentionLayer(d=8, heads=2, points=2, ffn_dim=16, dropout=0.1).eval()
     query, pos, points, features = cross_inputs(points.double(), T=1)
     P2, Tr = camera()
     mask = torch.tensor([[True, True, False]])
     same_frame = torch.eye(4, dtype=torch.float64)[None, None]
-    args = (query.float(), pos.float(), points, [features[0].float()], Camera(P2, Tr, same_frame, IMAGE_HW))
+    args = (query.float(), pos.float(), points, features.float(), Camera(P2, Tr, same_frame, IMAGE_HW))
     out = layer(*args, mask)
     assert out.shape == (1, 3, 8)
     assert out[0, 2].abs().max() == 0.0  # padding

@@ -39,7 +39,7 @@ def test_verdict_wrong_never_raises(answer, expected, says):
 
 
 def test_check_prints_one_line_and_the_hint(capsys):
-    dca = DeformableCrossAttention(d=16, heads=8, levels=1, points=8)
+    dca = DeformableCrossAttention(d=16, heads=8, points=8)
     assert exercises.check("4.2", [128, 64], module=dca) is None
     assert line(capsys) == "✓ Exercise 4.2: right."
     exercises.check("4.2", [64, 64], module=dca)
@@ -117,7 +117,7 @@ def _solvers():
         ("3.1", dict(m_out=small), np.flatnonzero(small)),
         ("3.3", dict(features=features, mask_token=mask_token), 3),
         ("4.1", dict(fmap=fmap, point=(0.4, 0.6)), torch.tensor([12 * v + 2 * u, 12 * v + 2 * u + 1])),
-        ("4.2", dict(module=DeformableCrossAttention(d=8, heads=2, levels=1, points=3)), [12, 6]),
+        ("4.2", dict(module=DeformableCrossAttention(d=8, heads=2, points=3)), [12, 6]),
         ("5.1", dict(m_out=grid[:128, :128, :16]),
          grid[:128, :128, :16].reshape(64, 2, 64, 2, 8, 2).any(axis=(1, 3, 5))),
         ("5.3", dict(grid=(256, 256, 32), d=128), 256 * 256 * 32 * 128),

@@ -218,7 +218,8 @@ def test_predict_with_attention_samples_on_the_ring_around_the_projected_centre(
     labels, out = tiny_s.predict_with_attention(images, cam(P2, Tr, l2f), m_out)
     assert torch.equal(labels, tiny_s.predict(images, cam(P2, Tr, l2f), m_out))  # the same forward pass
     c = tiny_s.config
-    assert out["pixels"].shape == (1, 1, 2, c.heads, 1, c.points, 2) and out["hit"].tolist() == [[[False, True]]]
+    assert out["pixels"].shape == (1, 1, 2, c.heads, c.points, 2) and out["hit"].tolist() == [[[False, True]]]
+    assert out["weights"].shape == (1, 1, 2, c.heads, c.points)
     centre = out["centres"][0, 1].double()  # index order: (0, 0, 2) first, then (20, 32, 2)
     assert torch.allclose(centre, torch.tensor([16.4, 0.4, 0.0], dtype=torch.float64), atol=1e-5)
     pixel = P2[0].double() @ Tr[0].double() @ torch.cat([centre, torch.ones(1, dtype=torch.float64)])
@@ -229,7 +230,7 @@ def test_predict_with_attention_samples_on_the_ring_around_the_projected_centre(
         angle = 2 * np.pi * h / c.heads
         for i in range(c.points):
             expected = reference + (i + 1) * torch.tensor([np.cos(angle) * W / Wf, np.sin(angle) * H / Hf])
-            assert torch.allclose(out["pixels"][0, 0, 1, h, 0, i].double(), expected, atol=1e-3)
+            assert torch.allclose(out["pixels"][0, 0, 1, h, i].double(), expected, atol=1e-3)
     assert torch.allclose(out["weights"], torch.full_like(out["weights"], 1 / c.points))
 
 

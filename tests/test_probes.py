@@ -197,7 +197,7 @@ def test_pipeline_features_shapes_and_consistency(tiny):
         x, pos = tiny.queries(proposals)  # (1, Np, d) each
         torch.testing.assert_close(out["queries_in"], (x + pos)[0])
         centres = tiny.voxel_centres[proposals.index]
-        refined = tiny.cross_layers[0](x, pos, centres, [out["image"][None]], camera.to(dtype=torch.float32),
+        refined = tiny.cross_layers[0](x, pos, centres, out["image"][None], camera.to(dtype=torch.float32),
                                        proposals.mask)
         torch.testing.assert_close(out["queries_out"], refined[0])
         # the voxels are what the output head reads

@@ -31,7 +31,6 @@ Conventions used throughout:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -50,36 +49,34 @@ __all__ = [
 # Eq. 4: deformable cross-attention over the hit views
 
 
-def _ring_offsets(heads: int, levels: int, points: int) -> Tensor:
-    """(heads, levels, points, 2) offsets: head h at angle 2πh/heads, point i at radius i + 1."""
+def _ring_offsets(heads: int, points: int) -> Tensor:
+    """(heads, points, 2) offsets: head h at angle 2πh/heads, point i at radius i + 1."""
     angle = 2 * math.pi * torch.arange(heads, dtype=torch.float64) / heads  # (M,)
     direction = torch.stack([angle.cos(), angle.sin()], -1)  # (M, 2) as (x, y)
     radius = torch.arange(1, points + 1, dtype=torch.float64)  # (P,)
-    ring = direction[:, None, :] * radius[None, :, None]  # (M, P, 2)
-    return ring[:, None].expand(heads, levels, points, 2).float()  # (M, L, P, 2)
+    return (direction[:, None, :] * radius[None, :, None]).float()  # (M, P, 2)
 
 
 class DeformableCrossAttention(nn.Module):
     """Eq. 4: DCA(q_p, F^2D) = 1/|V_t| Σ_{t ∈ V_t} DA(q_p, P(p, t), F^2D_t).
 
     Every proposal query is projected into each of the T frames; in each frame it samples
-    M heads × L levels × P points around its reference point with Eq. 3, and the results
-    are averaged over the frames it hits. Offsets are learned in pixels of the level's
+    M heads × P points of the frame's feature map around its reference point with Eq. 3, and
+    the results are averaged over the frames it hits. Offsets are learned in pixels of the
     feature map and start on a ring (head h at angle 2πh/M, point i at radius i + 1
-    feature-map pixels, the same on every level); attention weights start uniform over
-    the L·P samples of a head.
+    feature-map pixels); attention weights start uniform over the P points of a head.
 
     All T frames are sampled for every query and the misses are dropped afterwards: simple
     and fully batched, at the cost of sampling the missed views too.
     """
 
-    def __init__(self, d: int = 128, heads: int = 8, levels: int = 1, points: int = 8):
+    def __init__(self, d: int = 128, heads: int = 8, points: int = 8):
         super().__init__()
         if d % heads:
             raise ValueError(f"d={d} must be divisible by heads={heads}")
-        self.d, self.heads, self.levels, self.points = d, heads, levels, points
-        self.sampling_offsets = nn.Linear(d, heads * levels * points * 2)  # δp, feature-map pixels
-        self.attention_weights = nn.Linear(d, heads * levels * points)  # A before the softmax
+        self.d, self.heads, self.points = d, heads, points
+        self.sampling_offsets = nn.Linear(d, heads * points * 2)  # δp, feature-map pixels
+        self.attention_weights = nn.Linear(d, heads * points)  # A before the softmax
         self.value_proj = nn.Linear(d, d)  # W_s
         self.output_proj = nn.Linear(d, d)
         self.reset_parameters()
@@ -87,7 +84,7 @@ class DeformableCrossAttention(nn.Module):
     def reset_parameters(self) -> None:
         nn.init.zeros_(self.sampling_offsets.weight)
         with torch.no_grad():
-            self.sampling_offsets.bias.copy_(_ring_offsets(self.heads, self.levels, self.points).flatten())  # (M·L·P·2,)
+            self.sampling_offsets.bias.copy_(_ring_offsets(self.heads, self.points).flatten())  # (M·P·2,)
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
         for proj in (self.value_proj, self.output_proj):
@@ -99,7 +96,7 @@ class DeformableCrossAttention(nn.Module):
         query: Tensor,
         query_pos: Tensor | None,
         reference_points: Tensor,
-        features: Sequence[Tensor],
+        features: Tensor,
         camera: Camera,
         mask: Tensor | None = None,
     ) -> Tensor:
@@ -113,9 +110,9 @@ class DeformableCrossAttention(nn.Module):
                 None for none.
             reference_points: Tensor of shape (B, Np, 3) giving each proposal's voxel centre
                 in the current LiDAR frame, metres.
-            features: sequence of L Tensors of shape (B, T, d, H_l, W_l) giving the image
-                features of the T frames (the order of `camera.lidar_to_frame`), one per
-                level; each map is taken to cover the whole H × W image.
+            features: Tensor of shape (B, T, d, Hf, Wf) giving the image features F^2D_t of
+                the T frames (the order of `camera.lidar_to_frame`); each map is taken to
+                cover the whole H × W image.
             camera: `geometry.Camera` of the T frames (projection, frame transforms,
                 image size), on the query's device.
             mask: bool Tensor of shape (B, Np), True for real proposals and False for
@@ -129,27 +126,24 @@ class DeformableCrossAttention(nn.Module):
         """
         B, Np, d = query.shape
         T = camera.n_frames
-        M, L, P = self.heads, self.levels, self.points
-        if len(features) != L:
-            raise ValueError(f"expected {L} feature levels, got {len(features)}")
-        for f in features:
-            if f.dim() != 5 or f.shape[:3] != (B, T, d):
-                raise ValueError(f"every feature level must be (B={B}, T={T}, d={d}, H_l, W_l), got {tuple(f.shape)}")
-        shapes = torch.tensor([tuple(f.shape[-2:]) for f in features], device=query.device)  # (L, 2) as (H, W)
+        M, P = self.heads, self.points
+        if not isinstance(features, Tensor) or features.dim() != 5 or features.shape[:3] != (B, T, d):
+            got = tuple(features.shape) if isinstance(features, Tensor) else f"a {type(features).__name__}"
+            raise ValueError(f"features must be one Tensor (B={B}, T={T}, d={d}, Hf, Wf), got {got}")
+        Hf, Wf = features.shape[-2:]
 
         # 1-3. Reference points, sampling locations and attention weights in every frame.
-        locations, weights, hit = self.sampling(query, query_pos, reference_points, shapes, camera,
-                                                mask)  # (B, T, Np, M, L, P, 2), (B, T, Np, M, L, P), (B, T, Np)
+        locations, weights, hit = self.sampling(query, query_pos, reference_points, (Hf, Wf), camera,
+                                                mask)  # (B, T, Np, M, P, 2), (B, T, Np, M, P), (B, T, Np)
 
-        # 4. Values of every frame, then Eq. 3 in all frames at once.
-        value = torch.cat([f.flatten(3) for f in features], dim=3)  # (B, T, d, S)
-        value = self.value_proj(value.transpose(2, 3))  # (B, T, S, d)
-        value = value.reshape(B * T, -1, M, d // M)  # (B·T, S, M, D)
+        # 4. Values of every frame, then Eq. 3 in all frames at once (one feature map: L = 1).
+        value = self.value_proj(features.flatten(3).transpose(2, 3))  # (B, T, Hf·Wf, d)
+        value = value.reshape(B * T, Hf * Wf, M, d // M)  # (B·T, Hf·Wf, M, D)
         sampled = deformable_attention_core(
             value,
-            shapes,
-            locations.reshape(B * T, Np, M, L, P, 2),  # (B·T, Np, M, L, P, 2)
-            weights.reshape(B * T, Np, M, L, P),  # (B·T, Np, M, L, P)
+            torch.tensor([[Hf, Wf]], device=query.device),  # (L=1, 2) as (H, W)
+            locations.reshape(B * T, Np, M, 1, P, 2),  # (B·T, Np, M, L=1, P, 2)
+            weights.reshape(B * T, Np, M, 1, P),  # (B·T, Np, M, L=1, P)
         )  # (B·T, Np, d)
         sampled = sampled.view(B, T, Np, d)  # (B, T, Np, d)
 
@@ -166,30 +160,27 @@ class DeformableCrossAttention(nn.Module):
         query: Tensor,
         query_pos: Tensor | None,
         reference_points: Tensor,
-        spatial_shapes: Tensor,
+        feature_hw: tuple[int, int],
         camera: Camera,
         mask: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Where each proposal samples the images, and with which weights (steps 1-3 of
-        `forward`; arguments as there, with the features' (H_l, W_l) in `spatial_shapes`,
-        an integer Tensor (L, 2)).
+        `forward`; arguments as there, with the feature map's size (Hf, Wf) in `feature_hw`).
 
         Returns:
-            locations: Tensor of shape (B, T, Np, M, L, P, 2) giving P(p, t) + δp as
+            locations: Tensor of shape (B, T, Np, M, P, 2) giving P(p, t) + δp as
                 normalised (x, y) image coordinates (multiply by (W, H) for pixels); a
                 missed view's reference is parked at the image centre.
-            weights: Tensor of shape (B, T, Np, M, L, P) giving A, a softmax over the
-                L·P samples of each head (the same in every frame).
+            weights: Tensor of shape (B, T, Np, M, P) giving A, a softmax over the P
+                points of each head (the same in every frame).
             hit: bool Tensor of shape (B, T, Np): the views that count (padding hits none).
         """
         B, Np, d = query.shape
         T = camera.n_frames
-        M, L, P = self.heads, self.levels, self.points
-        if d != self.d or tuple(spatial_shapes.shape) != (L, 2):
-            raise ValueError(
-                f"expected query (B, Np, {self.d}) and {L} feature levels, got {tuple(query.shape)} and "
-                f"spatial_shapes {tuple(spatial_shapes.shape)}"
-            )
+        M, P = self.heads, self.points
+        Hf, Wf = feature_hw
+        if d != self.d:
+            raise ValueError(f"expected query (B, Np, {self.d}), got {tuple(query.shape)}")
         if mask is not None and mask.shape != (B, Np):
             raise ValueError(f"mask must be (B, Np) = ({B}, {Np}), got {tuple(mask.shape)}")
 
@@ -199,15 +190,15 @@ class DeformableCrossAttention(nn.Module):
             hit = hit & mask[:, None, :]  # padding hits nothing
         reference = torch.where(hit[..., None], reference.to(query.dtype), 0.5)  # park the misses mid-image; step 5 drops them
 
-        # 2. Offsets from the query, in pixels of each level, normalised by its size.
+        # 2. Offsets from the query, in feature-map pixels, normalised by the map's size.
         q = query if query_pos is None else query + query_pos
-        level_wh = spatial_shapes.flip(1).to(query.dtype)  # (L, 2) as (W, H)
-        offsets = self.sampling_offsets(q).view(B, 1, Np, M, L, P, 2)  # (B, 1, Np, M, L, P, 2)
-        locations = reference[:, :, :, None, None, None, :] + offsets / level_wh[:, None, :]  # (B, T, Np, M, L, P, 2)
+        map_wh = torch.tensor([Wf, Hf], dtype=query.dtype, device=query.device)  # (2,) as (W, H)
+        offsets = self.sampling_offsets(q).view(B, 1, Np, M, P, 2)  # (B, 1, Np, M, P, 2)
+        locations = reference[:, :, :, None, None, :] + offsets / map_wh  # (B, T, Np, M, P, 2)
 
-        # 3. Attention weights: softmax over the L·P samples of each head.
-        weights = self.attention_weights(q).view(B, Np, M, L * P).softmax(-1)  # (B, Np, M, L·P)
-        weights = weights.view(B, 1, Np, M, L, P).expand(B, T, Np, M, L, P)  # (B, T, Np, M, L, P)
+        # 3. Attention weights: softmax over the P points of each head.
+        weights = self.attention_weights(q).view(B, Np, M, P).softmax(-1)  # (B, Np, M, P)
+        weights = weights.view(B, 1, Np, M, P).expand(B, T, Np, M, P)  # (B, T, Np, M, P)
         return locations, weights, hit
 
 
@@ -293,16 +284,16 @@ class DeformableSelfAttention3D(nn.Module):
 
         # 2. 3D offsets from the query, in voxels, normalised by the grid size.
         q = x if pos is None else x + pos
-        offsets = self.sampling_offsets(q).view(B, N, M, 1, P, 3)  # (B, N, M, 1, P, 3)
-        locations = reference[None, :, None, None, None, :] + offsets / size  # (B, N, M, 1, P, 3)
+        offsets = self.sampling_offsets(q).view(B, N, M, 1, P, 3)  # (B, N, M, L=1, P, 3)
+        locations = reference[None, :, None, None, None, :] + offsets / size  # (B, N, M, L=1, P, 3)
 
         # 3. Attention weights: softmax over the P points of each head.
         weights = self.attention_weights(q).view(B, N, M, P).softmax(-1)  # (B, N, M, P)
-        weights = weights.view(B, N, M, 1, P)  # (B, N, M, 1, P)
+        weights = weights.view(B, N, M, 1, P)  # (B, N, M, L=1, P)
 
-        # 4. Values, then Eq. 3 with trilinear sampling of the volume.
+        # 4. Values, then Eq. 3 with trilinear sampling of the volume (one volume: L = 1).
         value = self.value_proj(x).view(B, N, M, d // M)  # (B, N, M, D)
-        shapes = torch.tensor([[X, Y, Z]], device=x.device)  # (1, 3)
+        shapes = torch.tensor([[X, Y, Z]], device=x.device)  # (L=1, 3)
         out = deformable_attention_core_3d(value, shapes, locations, weights)  # (B, N, d)
 
         # 5. Output projection.
@@ -369,9 +360,9 @@ class CrossAttentionLayer(nn.Module):
     """One stage-2 cross-attention layer (Eq. 4), post-norm:
     x = LN(q + DCA(q)); out = LN(x + FFN(x))."""
 
-    def __init__(self, d: int = 128, heads: int = 8, levels: int = 1, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1):
+    def __init__(self, d: int = 128, heads: int = 8, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1):
         super().__init__()
-        self.attn = DeformableCrossAttention(d, heads, levels, points)
+        self.attn = DeformableCrossAttention(d, heads, points)
         self.dropout = Dropout(dropout)
         self.norm1 = _layer_norm(d)
         self.ffn = FeedForward(d, ffn_dim, dropout)
@@ -382,7 +373,7 @@ class CrossAttentionLayer(nn.Module):
         query: Tensor,
         query_pos: Tensor | None,
         reference_points: Tensor,
-        features: Sequence[Tensor],
+        features: Tensor,
         camera: Camera,
         mask: Tensor | None = None,
     ) -> Tensor:

@@ -110,7 +110,7 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
             centres = samples["centres"][0][samples["mask"][0]].numpy()  # (Np, 3)
             rec.log_points("world/proposals", centres, colors=np.array([20, 20, 20], np.uint8), radii=0.15)
             picked = attention_queries(centres, samples["hit"][0, 0][samples["mask"][0]].numpy())
-            picked_pixels = samples["pixels"][0, 0, picked].numpy()  # (n, M, 1, P, 2)
+            picked_pixels = samples["pixels"][0, 0, picked].numpy()  # (n, M, P, 2)
             _log_attention(rec, centres[picked], picked_pixels, samples["weights"][0, 0, picked].numpy())
             rec.log_voxels("world/prediction", voxels.observed_only(prediction, target))
             rec.log_voxels("world/prediction_unscored", np.where(target == kitti.IGNORE, prediction, 0).astype(np.uint8))
@@ -238,10 +238,10 @@ def run_real(out_dir, occupancy_net, voxformer, lmscnet=None, root=None) -> dict
 def _log_attention(rec: record.Recorder, centres: np.ndarray, pixels: np.ndarray, weights: np.ndarray) -> None:
     """A few queries (world/attention) and where their first cross-attention layer samples
     the image (world/camera/image/attention), one colour per query, radius ~ weight."""
-    n, M, L, P, _ = pixels.shape  # (n, M, 1, P, 2)
+    n, M, P, _ = pixels.shape  # (n, M, P, 2)
     colors = QUERY_COLORS[np.arange(n) % len(QUERY_COLORS)]  # (n, 3)
     rec.log_points("world/attention", centres, colors=colors, radii=0.3)
-    per_sample = np.repeat(colors, M * L * P, axis=0)  # (n·M·L·P, 3)
+    per_sample = np.repeat(colors, M * P, axis=0)  # (n·M·P, 3)
     radii = 2.0 + 8.0 * weights.reshape(-1)  # pixels: a head's P weights sum to 1
     rec.log_image_points("world/camera/image/attention", pixels.reshape(-1, 2), colors=per_sample, radii=radii)
 
@@ -259,7 +259,7 @@ def write_figures(out_dir: Path, image, stereo, m_in, m_out, prediction, target,
                   attention) -> None:
     """image.png, depth.png (and depth_error.png when the true depth exists), bev.png,
     bev_stage1.png, bev_prediction.png, attention.png (`attention`: the recorded queries'
-    sampling pixels (n, M, 1, P, 2), voxel centres (n, 3) and reference pixels (n, 2))."""
+    sampling pixels (n, M, P, 2), voxel centres (n, 3) and reference pixels (n, 2))."""
     viz.show_image(image, ax=plt.subplots(figsize=(12, 4))[1], title=f"cam2, frame {frame}")
     plt.savefig(out_dir / "image.png", dpi=100, bbox_inches="tight")
     plt.close("all")
@@ -288,7 +288,7 @@ def write_figures(out_dir: Path, image, stereo, m_in, m_out, prediction, target,
             viz.bev(grid, ax=ax, hide_ignored=hide, title=title, **options)
         fig.savefig(out_dir / name, dpi=100, bbox_inches="tight")
         plt.close("all")
-    pixels, centres, references = attention  # (n, M, 1, P, 2), (n, 3), (n, 2)
+    pixels, centres, references = attention  # (n, M, P, 2), (n, 3), (n, 2)
     labels = [f"query {q + 1}: voxel {c[0]:.1f} m ahead, {c[1]:+.1f} m left" for q, c in enumerate(centres)]
     viz.attention_samples(image, pixels, references, labels, QUERY_COLORS[np.arange(len(pixels)) % len(QUERY_COLORS)],
                           title="cross-attention samples of a few queries (layer 1, Eq. 4); x: the voxel centre projected")

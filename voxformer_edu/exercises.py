@@ -206,7 +206,7 @@ _EXERCISES: dict[str, _Exercise] = {
     "3.3": _Exercise(_mask_token_count, "every voxel that is not proposed gets the mask token; frame 5 is the second "
                                         "sample of the batch"),
     "4.1": _Exercise(_bilinear_sample, "u = x·W - 0.5 and v = y·H - 0.5; fmap is indexed [row, column], i.e. [v, u]"),
-    "4.2": _Exercise(_layer_sizes, "every head, level and point needs an offset (x, y) and one weight"),
+    "4.2": _Exercise(_layer_sizes, "every head and point needs an offset (x, y) and one weight"),
     "5.1": _Exercise(_pooled_mask, "split each axis into (blocks, 2) with one reshape, then 'any' over the three "
                                    "axes of size 2"),
     "5.3": _Exercise(_query_table_size, "one row of d numbers for every voxel of the grid"),

@@ -234,7 +234,7 @@ class VoxFormer(nn.Module):
         self.backbone = ImageBackbone(c.backbone)
         self.queries = VoxelQueries(c.query_grid, c.d)
         self.cross_layers = nn.ModuleList(
-            CrossAttentionLayer(c.d, c.heads, 1, c.points, c.ffn_dim, c.dropout) for _ in range(c.n_cross)
+            CrossAttentionLayer(c.d, c.heads, c.points, c.ffn_dim, c.dropout) for _ in range(c.n_cross)
         )
         self.self_layers = nn.ModuleList(
             SelfAttentionLayer(c.d, c.heads, c.points, c.ffn_dim, c.dropout) for _ in range(c.n_self)
@@ -348,9 +348,9 @@ class VoxFormer(nn.Module):
 
         # 3. Deformable cross-attention from the proposals to their hit views (Eq. 4).
         if trace is not None:
-            trace.update(query=x, query_pos=pos, centres=centres, mask=proposals.mask, features=[features], camera=camera)
+            trace.update(query=x, query_pos=pos, centres=centres, mask=proposals.mask, features=features, camera=camera)
         for layer in self.cross_layers:
-            x = layer(x, pos, centres, [features], camera, proposals.mask)  # (B, Np, d)
+            x = layer(x, pos, centres, features, camera, proposals.mask)  # (B, Np, d)
 
         # 4. F^3D: the updated proposals at their voxels, the mask token everywhere else.
         voxels = self.queries.complete(x, proposals)  # (B, Nq, d)
@@ -377,9 +377,9 @@ class VoxFormer(nn.Module):
             dict of
             "centres": (B, Np, 3) the proposals' voxel centres, metres, current LiDAR frame;
             "mask": bool (B, Np), True for real proposals (False: padding);
-            "pixels": (B, T, Np, M, 1, P, 2) the sampling points p + δp as pixel
+            "pixels": (B, T, Np, M, P, 2) the sampling points p + δp of every head as pixel
                 coordinates (u, v) of each frame, in P2's convention (pixel i's centre at i);
-            "weights": (B, T, Np, M, 1, P) their attention weights (each head sums to 1);
+            "weights": (B, T, Np, M, P) their attention weights (each head's P sum to 1);
             "hit": bool (B, T, Np), the views a proposal projects into.
         """
         if not self.cross_layers:
@@ -389,10 +389,10 @@ class VoxFormer(nn.Module):
         labels = upsample_to_benchmark(self(images, camera, m_out, trace=seen).argmax(1))  # (B, 256, 256, 32)
         # 2. Its sampling locations, normalised -> pixels (`geometry.normalize_pixels` inverted).
         H, W = seen["camera"].image_hw
-        shapes = torch.tensor([tuple(f.shape[-2:]) for f in seen["features"]], device=labels.device)  # (L, 2) as (H_l, W_l)
+        feature_hw = tuple(seen["features"].shape[-2:])  # (Hf, Wf)
         locations, weights, hit = self.cross_layers[0].attn.sampling(seen["query"], seen["query_pos"], seen["centres"],
-                                                                     shapes, seen["camera"], seen["mask"])
-        pixels = locations * torch.tensor([W, H], dtype=locations.dtype, device=locations.device) - 0.5  # (B, T, Np, M, 1, P, 2)
+                                                                     feature_hw, seen["camera"], seen["mask"])
+        pixels = locations * torch.tensor([W, H], dtype=locations.dtype, device=locations.device) - 0.5  # (B, T, Np, M, P, 2)
         return labels, {"centres": seen["centres"], "mask": seen["mask"], "pixels": pixels, "weights": weights, "hit": hit}
 
     @torch.no_grad()
