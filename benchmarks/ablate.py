@@ -3,14 +3,17 @@ variant trained on the same data with the same schedule and seeds, scored on the
 sequences, and timed per training step.
 
     python benchmarks/ablate.py --dataset data/synth --stage1-checkpoint checkpoints/stage1_tiny/model.pt \\
-        --seeds 0 1 [--variants voxformer_s no_self_attention ...] [--steps 400] [--runs runs/ablations]
+        --seeds 0 1 [--variants voxformer_s no_self_attention ...] [--steps 400] [--runs runs/ablations] \\
+        [--attention-core compiled]
     python benchmarks/ablate.py --collect [--runs runs/ablations]      # gather what is done
-    python benchmarks/ablate.py --retime [--variants ...]      # time the finished runs' steps again, alone
+    python benchmarks/ablate.py --retime [--variants ...] [--attention-core compiled]  # time the finished runs' steps again
     python benchmarks/ablate.py --dataset data_samples --train-sequences 00 --val-sequences 00 \
         --preset tiny --steps 2 --repeats 1 --runs /tmp/ablations --results /tmp/ablations.json  # a try-out
 
-Each (variant, seed) trains into RUNS/VARIANT/seed_S, one thread, with the attention core that
-VOXFORMER_EDU_KERNEL picks (recorded in the result): resumed from its checkpoint.pt when one is
+Each (variant, seed) trains into RUNS/VARIANT/seed_S, one thread, with its preset's attention
+core or `--attention-core` (`VoxFormerConfig.attention_core`, recorded in the result as
+"attention_core"; a result.json that records a "kernel" instead, "torch" or "compiled", ran the
+"fast" or the "compiled" core): resumed from its checkpoint.pt when one is
 there (a stopped run continues bit for bit), scored when its model.pt is there, skipped when
 its result.json is. A run's result.json holds the command and commit that made it, its scores
 per range (fractions in [0, 1]), the median time of one training step, the peak memory of the
@@ -42,12 +45,14 @@ import torch
 
 from measure import in_child, machine
 
-from voxformer_edu import attention_core, evaluation, files, kitti, metrics, pipeline, train
+from voxformer_edu import evaluation, files, kitti, metrics, pipeline, train
+from voxformer_edu.attention_core import CORES
 
 REPO = Path(__file__).resolve().parent.parent
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", *(f"{i:02d}" for i in range(10, 44)))  # the 400 labelled frames
 VAL_SEQUENCES = ("08", "09")  # generated with seed 2, like checkpoints/validation.json's
 RANGES = ("12.8", "25.6", "51.2")
+KERNEL_CORES = {"torch": "fast", "compiled": "compiled"}  # the "kernel" of a result.json -> the attention core it ran
 
 
 @dataclass(frozen=True)
@@ -141,6 +146,24 @@ def preset(v: Variant, args) -> str:
     return args.preset if args.preset and v.model in ("voxformer-s", "voxformer-t") else v.preset
 
 
+def model_options(v: Variant, core: str | None) -> dict:
+    """The variant's TrainConfig.model_options, with the attention core `core` for VoxFormer (None: the preset's)."""
+    attends = core is not None and v.model in ("voxformer-s", "voxformer-t")
+    return {**v.options, **({"attention_core": core} if attends else {})}
+
+
+def attention_core_of(v: Variant, preset_name: str, core: str | None) -> str | None:
+    """The attention core the variant runs (None: a model without attention)."""
+    config = train.configured_model(train.TrainConfig(model=v.model, preset=preset_name,
+                                                      model_options=model_options(v, core)))
+    return getattr(config, "attention_core", None)
+
+
+def recorded_core(entry: dict) -> str | None:
+    """The attention core a result.json says its run used."""
+    return entry["attention_core"] if "attention_core" in entry else KERNEL_CORES.get(entry.get("kernel"))
+
+
 def train_config(name: str, seed: int, args, run: Path) -> train.TrainConfig:
     """The variant's training: the small VoxFormer-S recipe (AdamW, lr 1e-3 after a linear
     warm-up of a twelfth of the steps, then cosine; batch 1; Eq. 6's weights from the
@@ -151,7 +174,8 @@ def train_config(name: str, seed: int, args, run: Path) -> train.TrainConfig:
     return train.TrainConfig(
         model=v.model, preset=preset(v, args), dataset=str(args.dataset), train_sequences=tuple(args.train_sequences),
         val_sequences=(), steps=args.steps, batch_size=1, lr=1e-3, warmup_steps=max(1, round(args.steps / 12)),
-        seed=seed, checkpoint_every=50, out=str(run), class_weights="dataset", model_options=dict(v.options),
+        seed=seed, checkpoint_every=50, out=str(run), class_weights="dataset",
+        model_options=model_options(v, args.attention_core),
         **(source if v.model != "lmscnet" else {}))
 
 
@@ -169,12 +193,14 @@ def raw_depth_scores(args) -> dict:
     return {r: {**s, "miou": None} for r, s in result.items()}
 
 
-def step_cost(name: str, preset_name: str, repeats: int) -> dict:
-    """Median training-step time (s) and peak memory (MiB) of a variant, on the sample."""
+def step_cost(name: str, preset_name: str, repeats: int, core: str | None = None) -> dict:
+    """Median training-step time (s) and peak memory (MiB) of a variant, on the sample, with
+    the attention core `core` (None: the preset's)."""
     import bench_step  # the benchmark of one step, beside this script
 
     v = VARIANTS[name]
-    config = train.configured_model(train.TrainConfig(model=v.model, preset=preset_name, model_options=dict(v.options)))
+    config = train.configured_model(train.TrainConfig(model=v.model, preset=preset_name,
+                                                      model_options=model_options(v, core)))
     return bench_step.step_cost(v.model, config, repeats, m_in_proposals=v.proposals == "m_in")
 
 
@@ -185,7 +211,8 @@ def write_json(path, obj) -> None:
 
 def timed_step(name: str, preset_name: str, args) -> dict:
     """The result.json keys of a variant's step cost, measured in a fresh process (no memory reused)."""
-    cost = in_child(__file__, "--child", name, "--preset", preset_name, "--repeats", str(args.repeats))
+    core = ["--attention-core", args.attention_core] if args.attention_core else []
+    cost = in_child(__file__, "--child", name, "--preset", preset_name, "--repeats", str(args.repeats), *core)
     if "error" in cost:
         raise SystemExit(f"{name}: timing the step {cost['error']}")
     return {"step_seconds": round(cost["step"], 3), "peak_memory_mib": round(cost["peak"], 1),
@@ -214,7 +241,7 @@ def run_one(name: str, seed: int, args) -> Path:
         entry["ranges"] = scores(evaluation.evaluate_checkpoint(run / "model.pt", args.dataset, args.val_sequences,
                                                                 device="cpu"))
         entry.update(timed_step(name, cfg.preset, args), steps=cfg.steps, preset=cfg.preset,
-                     kernel=attention_core.kernel())
+                     attention_core=attention_core_of(v, cfg.preset, args.attention_core))
     write_json(result, entry)
     return result
 
@@ -226,10 +253,11 @@ def retime(name: str, args) -> None:
     entries = [json.loads(p.read_text()) for p in paths]
     if not entries or VARIANTS[name].model is None:
         return
-    kernels = {entry["kernel"] for entry in entries} | {attention_core.kernel()}
-    if len(kernels) > 1:
-        raise SystemExit(f"{name}: its runs were timed with the {sorted(kernels)} attention cores; "
-                         "set VOXFORMER_EDU_KERNEL to the one in their result.json")
+    now = attention_core_of(VARIANTS[name], entries[0]["preset"], args.attention_core)
+    cores = {recorded_core(entry) for entry in entries}
+    if now is not None and cores != {now}:
+        raise SystemExit(f"{name}: its runs used the {sorted(map(str, cores))} attention core(s), the retiming "
+                         f"{now!r}; pass --attention-core with the one of their result.json")
     cost = timed_step(name, entries[0]["preset"], args)
     for path, entry in zip(paths, entries):
         entry.update(cost, retimed_by=args.command)
@@ -281,6 +309,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--steps", type=int, default=400, help="optimiser steps of every run (400)")
     parser.add_argument("--preset", default=None, help="the VoxFormer variants' preset (default: small)")
+    parser.add_argument("--attention-core", default=None, choices=CORES,
+                        help="the VoxFormer variants' implementation of Eq. 3 (default: the preset's)")
     parser.add_argument("--repeats", type=int, default=5, help="timed steps per variant (median)")
     parser.add_argument("--runs", default="runs/ablations", help="folder of the runs")
     parser.add_argument("--results", default=str(REPO / "results" / "ablations.json"))
@@ -292,7 +322,7 @@ def main(argv: list[str] | None = None) -> None:
     args.command = " ".join(["python", "benchmarks/ablate.py", *(sys.argv[1:] if argv is None else argv)])
     torch.set_num_threads(1)
     if args.child:  # a fresh process per timing: no memory reused from the training
-        print(json.dumps(step_cost(args.child, args.preset, args.repeats)))
+        print(json.dumps(step_cost(args.child, args.preset, args.repeats, args.attention_core)))
         return
     if args.retime:
         for name in args.variants:

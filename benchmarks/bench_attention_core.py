@@ -1,5 +1,5 @@
-"""The fast deformable attention core (Eq. 3) against its plain grid_sample formulation:
-forward + backward time and the memory the call adds, at the sizes the model runs.
+"""The three implementations of the deformable attention core (Eq. 3): forward + backward time
+and the memory the call adds, at the sizes the model runs.
 
     python benchmarks/bench_attention_core.py [--threads 1] [--repeats 3]
 
@@ -7,9 +7,9 @@ Cases: (a) 3D self-attention, the paper's 128 x 128 x 16 query grid as values an
 queries (262,144), at the tiny model's widths (M = 4 heads, P = 4 points, D = 8 channels
 per head); (b) 2D cross-attention at the paper's size, one level of 24 x 77 image
 features, M = 8, P = 8, D = 16, Nq = 28,706 (the occupancy proposals of a sample frame);
-(c) the same at the tiny widths. Three formulations: the reference, the fast op on its
-PyTorch path and the fast op through its compiled kernel (VOXFORMER_EDU_KERNEL=compiled,
-CPU only; its build is not timed). Locations are uniform over the map, weights a softmax
+(c) the same at the tiny widths. The three cores of `attention_core.CORES`: "reference"
+(grid_sample), "fast" (embedding_bag) and "compiled" (the C++ kernel, CPU only; its build is
+not timed). Locations are uniform over the map, weights a softmax
 over P, batch 1; the time is one call, its output's backward (a fixed random gradient)
 included, median of --repeats.
 
@@ -26,6 +26,7 @@ torch.cuda.max_memory_allocated() over the allocation before the call.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -37,7 +38,8 @@ import torch
 
 from measure import in_child, machine, peak_mb, reset_peak
 
-from voxformer_edu import attention_core
+from voxformer_edu.attention_core import deformable_attention_core, deformable_attention_core_3d
+from voxformer_edu.ops import compiled
 
 REPO = Path(__file__).resolve().parent.parent
 CASES = {  # name: (spatial shape, Nq, M heads, P points, D channels per head)
@@ -45,12 +47,7 @@ CASES = {  # name: (spatial shape, Nq, M heads, P points, D channels per head)
     "2D (bilinear)": ((24, 77), 28_706, 8, 8, 16),
     "2D (bilinear), tiny widths": ((24, 77), 28_706, 4, 4, 8),
 }
-OPS = {  # (dims, formulation): op
-    (2, "reference"): attention_core.deformable_attention_core_reference,
-    (2, "fast"): attention_core.deformable_attention_core,
-    (3, "reference"): attention_core.deformable_attention_core_3d_reference,
-    (3, "fast"): attention_core.deformable_attention_core_3d,
-}
+OPS = {2: deformable_attention_core, 3: deformable_attention_core_3d}  # dims: op
 
 
 # ----------------------------------------------------------------------------------------
@@ -81,11 +78,9 @@ def step(op, value, spatial_shapes, locations, weights, grad) -> None:
 def cost(case: str, formulation: str, device: str, repeats: int) -> dict:
     """Median time (s) and most memory added (MiB) of `repeats` forward + backward calls."""
     value, spatial_shapes, locations, weights, grad = inputs(case, device)
-    if formulation == "compiled":
-        os.environ["VOXFORMER_EDU_KERNEL"] = "compiled"
-        if attention_core.compiled_kernel() is None:  # built (or loaded from the cache) before timing
-            raise RuntimeError("the compiled kernel cannot be built here")
-    op = OPS[(len(CASES[case][0]), "reference" if formulation == "reference" else "fast")]
+    if formulation == "compiled" and compiled.compiled_kernel() is None:  # built (or loaded from the cache) before timing
+        raise RuntimeError("the compiled kernel cannot be built here")
+    op = functools.partial(OPS[len(CASES[case][0])], core=formulation)
     times, added = [], []
     if device == "cuda":
         step(op, value, spatial_shapes, locations, weights, grad)  # warm-up: kernels, allocator
@@ -162,10 +157,10 @@ def main() -> None:
     if "cuda" in devices:
         print(f"GPU: {torch.cuda.get_device_name()}")
     print(f"\nDeformable attention core (Eq. 3), forward + backward, batch 1, median of {args.repeats} calls, each "
-          "formulation in a fresh process. Reference: grid_sample per level and a weighted sum of the stacked "
-          "samples (deformable_attention_core*_reference); fast: deformable_attention_core* on its PyTorch path; "
-          "compiled: the same through its compiled kernel (VOXFORMER_EDU_KERNEL=compiled). Memory: the most the "
-          "call adds (output, input gradients and intermediates); speed-ups and ratios against the reference.\n")
+          "core in a fresh process (deformable_attention_core* with core=...). Reference: grid_sample per level "
+          "and a weighted sum of the samples; fast: embedding_bag over the corners with a custom backward; "
+          "compiled: the C++ kernel. Memory: the most the call adds (output, input gradients and "
+          "intermediates); speed-ups and ratios against the reference.\n")
     print("| op | size | reference time | reference memory | fast time | speed-up | fast memory | ratio "
           "| compiled time | speed-up | compiled memory | ratio |")
     print("|---" * 12 + "|")

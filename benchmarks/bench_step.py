@@ -1,6 +1,6 @@
 """One VoxFormer-S training step per CPU-sized preset, the budget of the retrained models.
 
-    python benchmarks/bench_step.py [--threads 1] [--repeats 5] [--presets tiny small] [--kernels torch compiled]
+    python benchmarks/bench_step.py [--threads 1] [--repeats 5] [--presets tiny small] [--cores fast compiled]
 
 A step is what the trainer does per batch of one: the forward pass on frame 0 of the bundled
 sample (its image, the committed stage-1 network's M_out, the 1:2 target), the release's
@@ -8,28 +8,31 @@ loss (`losses.ssc_loss`), backward, gradient clipping at 35 and one AdamW step, 
 train mode (dropout on). Each preset runs in a fresh child process: two warm-up steps, then
 the median of `--repeats` steps; the forward pass alone is timed the same way. Memory is the
 child's peak resident set during the timed steps (VmHWM, reset just before them). Every
-preset runs with each implementation of the attention core (`--kernels`: the PyTorch path
-and the compiled kernel, VOXFORMER_EDU_KERNEL). A preset whose image trunk is frozen (`lite0`)
-runs with and without the trainer's feature cache (`ImageBackbone.cache_features`: the
-warm-up steps fill it, so the timed steps run the FPN only). Prints a Markdown table for the README.
+preset runs with each implementation of the attention core given (`--cores`, set as the
+preset's `VoxFormerConfig.attention_core`; "fast" and "compiled" by default). A preset whose
+image trunk is frozen (`lite0`) runs with and without the trainer's feature cache
+(`ImageBackbone.cache_features`: the warm-up steps fill it, so the timed steps run the FPN
+only). Prints a Markdown table for the README.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import time
+from dataclasses import replace
 
 import torch
 
 from measure import in_child, machine, peak_mb, reset_peak
 
-from voxformer_edu import attention_core, checkpoint, geometry, losses, pipeline, train
+from voxformer_edu import checkpoint, geometry, losses, pipeline, train
+from voxformer_edu.attention_core import CORES
 from voxformer_edu.data import SemanticKittiSSC
 from voxformer_edu.backbone import ImageBackbone
 from voxformer_edu.model import VoxFormer, VoxFormerConfig
+from voxformer_edu.ops import compiled
 from voxformer_edu.resources import checkpoint_path, sample_root
 
 
@@ -101,16 +104,16 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--presets", nargs="+", default=["tiny", "small", "lite0"])
-    parser.add_argument("--kernels", nargs="+", default=list(attention_core.KERNELS), choices=attention_core.KERNELS)
+    parser.add_argument("--cores", nargs="+", default=["fast", "compiled"], choices=CORES)
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.child:  # a fresh process per preset, kernel and cache: no memory reused from an earlier one
+    if args.child:  # a fresh process per preset, core and cache: no memory reused from an earlier one
         torch.set_num_threads(args.threads)
-        preset, os.environ["VOXFORMER_EDU_KERNEL"], cache = args.child.split(",")
-        if os.environ["VOXFORMER_EDU_KERNEL"] == "compiled" and attention_core.compiled_kernel() is None:
+        preset, core, cache = args.child.split(",")
+        if core == "compiled" and compiled.compiled_kernel() is None:
             raise SystemExit("the compiled kernel cannot be built here")
-        print(json.dumps(step_cost("voxformer-s", getattr(VoxFormerConfig, preset)(), args.repeats,
-                                   cache=cache == "cache")))
+        config = replace(getattr(VoxFormerConfig, preset)(), attention_core=core)
+        print(json.dumps(step_cost("voxformer-s", config, args.repeats, cache=cache == "cache")))
         return
     print(f"Machine: {machine()}\n")
     print(f"One VoxFormer-S training step (forward, ssc_loss, backward, clip, AdamW), batch 1, frame 0 of the sample, "
@@ -122,13 +125,13 @@ def main() -> None:
         config = getattr(VoxFormerConfig, preset)()
         frozen = ImageBackbone(config.backbone).trunk.fully_frozen
         trunk = f"{config.backbone.architecture}{', frozen' if frozen else ''}"
-        for kernel in args.kernels:
+        for core in args.cores:
             for cache in ("cache", "none") if frozen else ("none",):
-                r = in_child(__file__, "--child", f"{preset},{kernel},{cache}", "--threads", str(args.threads),
+                r = in_child(__file__, "--child", f"{preset},{core},{cache}", "--threads", str(args.threads),
                              "--repeats", str(args.repeats))
                 row = (f"| {preset} | {' x '.join(map(str, config.query_grid))} | {trunk} | "
                        f"({config.n_cross} + {config.n_self}) x {config.points} | "
-                       f"{r.get('parameters', 0):,} | {kernel} | {'yes' if cache == 'cache' else 'no'} | ")
+                       f"{r.get('parameters', 0):,} | {core} | {'yes' if cache == 'cache' else 'no'} | ")
                 if "error" in r:
                     print(row + f"{r['error']} | – | – |")
                     continue

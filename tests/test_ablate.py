@@ -60,6 +60,8 @@ def test_variants_train_score_and_time_into_the_schema(tmp_path):
     # what each variant trained: the option in the model's config, the raw-depth proposals from M_in
     no_self = pipeline.load_model(runs / "no_self_attention" / "seed_3" / "model.pt")
     assert no_self.config == VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "n_self": 0})
+    assert json.loads((runs / "no_self_attention" / "seed_3" / "result.json").read_text())["attention_core"] == \
+        no_self.config.attention_core == "reference"  # the tiny preset's core, recorded
     state = torch.load(runs / "m_in_proposals" / "seed_3" / "model.pt", weights_only=True)
     assert Path(state["train_config"]["proposals_dir"]) == (runs / "raw_depth_proposals").resolve()
     assert state["train_config"]["seed"] == 3
@@ -81,15 +83,30 @@ def test_variants_train_score_and_time_into_the_schema(tmp_path):
     check_schema(json.loads(results.read_text()), ablate)
 
 
-def test_retiming_with_another_attention_core_is_refused(tmp_path, monkeypatch):
+@pytest.mark.parametrize("recorded, option, message", [
+    ({"kernel": "compiled"}, [], r"\['compiled'\] attention core\(s\), the retiming 'reference'"),
+    ({"kernel": "torch"}, ["--attention-core", "compiled"], r"\['fast'\] attention core\(s\), the retiming 'compiled'"),
+    ({"attention_core": "fast"}, [], r"\['fast'\] attention core\(s\), the retiming 'reference'"),
+])
+def test_retiming_with_another_attention_core_is_refused(tmp_path, recorded, option, message):
+    # result.json files that record a "kernel" ("torch": the fast core) read as their attention core
     ablate = _ablate()
     run = tmp_path / "no_self_attention" / "seed_0"
     run.mkdir(parents=True)
-    (run / "result.json").write_text(json.dumps({"seed": 0, "kernel": "compiled", "preset": "tiny"}))
-    monkeypatch.setenv("VOXFORMER_EDU_KERNEL", "torch")
-    with pytest.raises(SystemExit, match=r"no_self_attention: its runs were timed with the \['compiled', 'torch'\]"):
+    (run / "result.json").write_text(json.dumps({"seed": 0, "preset": "tiny", **recorded}))
+    with pytest.raises(SystemExit, match=r"no_self_attention: its runs used the " + message):
         ablate.main(["--retime", "--variants", "no_self_attention", "--runs", str(tmp_path),
-                     "--results", str(tmp_path / "out.json")])
+                     "--results", str(tmp_path / "out.json"), *option])
+
+
+def test_the_attention_core_option_reaches_the_voxformer_variants_only():
+    ablate = _ablate()
+    assert ablate.model_options(ablate.VARIANTS["no_self_attention"], "compiled") == {"n_self": 0,
+                                                                                   "attention_core": "compiled"}
+    assert ablate.model_options(ablate.VARIANTS["no_self_attention"], None) == {"n_self": 0}
+    assert ablate.model_options(ablate.VARIANTS["lmscnet"], "compiled") == {}
+    assert ablate.attention_core_of(ablate.VARIANTS["voxformer_s"], "small", None) == "fast"
+    assert ablate.attention_core_of(ablate.VARIANTS["lmscnet"], "paper", "compiled") is None
 
 
 def test_unknown_variants_are_refused(capsys):

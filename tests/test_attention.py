@@ -1,195 +1,18 @@
-"""Deformable attention (§3.4): the Eq. 3 core in 2D and 3D against naive loops, Eq. 4
-over the hit views, Eq. 5 in true 3D, and the post-norm layers."""
+"""Deformable attention (§3.4): Eq. 4 over the hit views, Eq. 5 in true 3D, the post-norm
+layers and their dropout. The Eq. 3 core itself, in each of its implementations, is tested in
+tests/test_attention_core.py."""
 
 import math
 
-import numpy as np
 import pytest
 import torch
 
 from voxformer_edu import attention
+from voxformer_edu.attention_core import CORES
 from voxformer_edu.geometry import Camera
+from voxformer_edu.ops import Dropout
 
 torch.set_num_threads(1)
-
-
-# ----------------------------------------------------------------------------------------
-# Naive references, written from Eq. 3: per query, head, level and point, interpolate the
-# map by hand (zero outside) and accumulate A · F(p + δp).
-
-
-def naive_bilinear(value, start, H, W, m, x, y):
-    """value (S, M, D) numpy; level at rows start.. of size H x W, row-major; (x, y) in [0, 1]."""
-    px, py = x * W - 0.5, y * H - 0.5  # continuous pixel coordinates, centres at integers
-    x0, y0 = math.floor(px), math.floor(py)
-    out = np.zeros(value.shape[-1])
-    for col, wx in ((x0, 1 - (px - x0)), (x0 + 1, px - x0)):
-        for row, wy in ((y0, 1 - (py - y0)), (y0 + 1, py - y0)):
-            if 0 <= col < W and 0 <= row < H:
-                out += wx * wy * value[start + row * W + col, m]
-    return out
-
-
-def naive_trilinear(value, start, X, Y, Z, m, x, y, z):
-    """value (S, M, D) numpy; level at rows start.., x-major (index = x·Y·Z + y·Z + z)."""
-    p = (x * X - 0.5, y * Y - 0.5, z * Z - 0.5)
-    i0 = [math.floor(c) for c in p]
-    out = np.zeros(value.shape[-1])
-    for i in (i0[0], i0[0] + 1):
-        for j in (i0[1], i0[1] + 1):
-            for k in (i0[2], i0[2] + 1):
-                w = (1 - abs(p[0] - i)) * (1 - abs(p[1] - j)) * (1 - abs(p[2] - k))
-                if 0 <= i < X and 0 <= j < Y and 0 <= k < Z:
-                    out += w * value[start + i * Y * Z + j * Z + k, m]
-    return out
-
-
-def naive_core(value, shapes, locations, weights):
-    value, locations, weights = value.numpy(), locations.numpy(), weights.numpy()
-    N, S, M, D = value.shape
-    _, Lq, _, L, P, dims = locations.shape
-    starts = np.concatenate([[0], np.cumsum([np.prod(s) for s in shapes])])
-    out = np.zeros((N, Lq, M * D))
-    for n in range(N):
-        for q in range(Lq):
-            for m in range(M):
-                for level in range(L):
-                    for p in range(P):
-                        loc = locations[n, q, m, level, p]
-                        if dims == 2:
-                            f = naive_bilinear(value[n], starts[level], *shapes[level], m, *loc)
-                        else:
-                            f = naive_trilinear(value[n], starts[level], *shapes[level], m, *loc)
-                        out[n, q, m * D : (m + 1) * D] += weights[n, q, m, level, p] * f
-    return torch.from_numpy(out)
-
-
-def random_core_inputs(shapes, dims, N=2, Lq=5, M=2, P=3, D=3, low=-0.2, high=1.2, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    S = sum(math.prod(s) for s in shapes)
-    L = len(shapes)
-    value = torch.randn(N, S, M, D, generator=g, dtype=torch.float64)
-    locations = low + (high - low) * torch.rand(N, Lq, M, L, P, dims, generator=g, dtype=torch.float64)
-    weights = torch.rand(N, Lq, M, L, P, generator=g, dtype=torch.float64)
-    return value, torch.tensor(shapes), locations, weights
-
-
-# ----------------------------------------------------------------------------------------
-# Eq. 3 in 2D
-
-
-@pytest.mark.parametrize("shapes", [[(3, 4)], [(3, 4), (5, 2)], [(1, 6), (4, 4), (2, 3)]])
-def test_core_2d_matches_naive_loop(shapes):
-    value, spatial, locations, weights = random_core_inputs(shapes, dims=2)
-    out = attention.deformable_attention_core(value, spatial, locations, weights)
-    assert out.shape == (2, 5, 2 * 3)
-    torch.testing.assert_close(out, naive_core(value, shapes, locations, weights), rtol=1e-12, atol=1e-12)
-
-
-@pytest.mark.parametrize("N, Lq, M, P, D", [(1, 1, 1, 1, 1), (3, 7, 4, 2, 5)])
-def test_core_2d_shapes_float32(N, Lq, M, P, D):
-    value, spatial, locations, weights = random_core_inputs([(6, 5), (3, 3)], 2, N, Lq, M, P, D)
-    out = attention.deformable_attention_core(value.float(), spatial, locations.float(), weights.float())
-    assert out.shape == (N, Lq, M * D) and out.dtype == torch.float32
-
-
-def test_core_2d_by_hand():
-    # One 2 x 2 map [[1, 2], [3, 4]], one head, one level, one point of weight 1.
-    value = torch.tensor([1.0, 2.0, 3.0, 4.0]).view(1, 4, 1, 1)  # row-major
-
-    def at(x, y):
-        loc = torch.tensor([x, y]).view(1, 1, 1, 1, 1, 2)
-        return attention.deformable_attention_core(value, torch.tensor([[2, 2]]), loc, torch.ones(1, 1, 1, 1, 1)).item()
-
-    assert at(0.5, 0.5) == pytest.approx(2.5)  # the centre of the map: mean of the 4 pixels
-    assert at(0.75, 0.25) == pytest.approx(2.0)  # centre of pixel (col 1, row 0)
-    assert at(0.25, 0.75) == pytest.approx(3.0)  # centre of pixel (col 0, row 1)
-    assert at(1.5, 0.5) == 0.0 and at(-0.3, 0.25) == 0.0  # outside
-    assert at(0.0, 0.25) == pytest.approx(0.5)  # on the left edge: half of pixel (0, 0), half outside
-    assert at(0.25, 1.0) == pytest.approx(1.5)  # on the bottom edge: half of pixel (0, 1)
-    # Two points weighted 0.3 and 0.7, and two heads concatenated.
-    value2 = torch.stack([value[..., 0], 10 * value[..., 0]], 2)  # (1, 4, 2, 1): head 1 is 10x head 0
-    loc = torch.tensor([[0.25, 0.25], [0.75, 0.75]]).view(1, 1, 1, 1, 2, 2).expand(1, 1, 2, 1, 2, 2)
-    w = torch.tensor([0.3, 0.7]).view(1, 1, 1, 1, 2).expand(1, 1, 2, 1, 2)
-    out = attention.deformable_attention_core(value2, torch.tensor([[2, 2]]), loc, w)
-    torch.testing.assert_close(out, torch.tensor([[[0.3 * 1 + 0.7 * 4, 10 * (0.3 * 1 + 0.7 * 4)]]]))
-
-
-def test_core_2d_far_outside_is_zero():
-    value, spatial, locations, weights = random_core_inputs([(3, 4), (5, 2)], dims=2)
-    for far in (-0.6, 1.6, 1e4):
-        out = attention.deformable_attention_core(value, spatial, torch.full_like(locations, far), weights)
-        assert out.abs().max() == 0.0
-
-
-def test_core_2d_gradcheck():
-    value, spatial, locations, weights = random_core_inputs(
-        [(3, 4), (2, 3)], 2, N=1, Lq=2, M=2, P=2, D=2, low=-0.1, high=1.1, seed=3
-    )
-    inputs = tuple(t.requires_grad_() for t in (value, locations, weights))
-    assert torch.autograd.gradcheck(lambda v, loc, w: attention.deformable_attention_core(v, spatial, loc, w), inputs)
-
-
-@pytest.mark.parametrize(
-    "bad",
-    [
-        dict(value=torch.zeros(2, 21, 2, 3)),  # S does not match the shapes
-        dict(spatial=torch.tensor([[3.0, 4.0], [5.0, 2.0]])),  # float shapes
-        dict(weights=torch.zeros(2, 5, 2, 2, 4)),  # P does not match
-        dict(locations=torch.zeros(2, 5, 2, 2, 3, 3)),  # (x, y, z) given to the 2D op
-    ],
-)
-def test_core_2d_rejects_bad_shapes(bad):
-    value, spatial, locations, weights = random_core_inputs([(3, 4), (5, 2)], dims=2)
-    args = dict(value=value, spatial=spatial, locations=locations, weights=weights) | bad
-    with pytest.raises(ValueError):
-        attention.deformable_attention_core(args["value"], args["spatial"], args["locations"], args["weights"])
-
-
-# ----------------------------------------------------------------------------------------
-# Eq. 3 in 3D
-
-
-@pytest.mark.parametrize("shapes", [[(4, 3, 2)], [(2, 5, 3), (3, 2, 4)]])
-def test_core_3d_matches_naive_loop(shapes):
-    value, spatial, locations, weights = random_core_inputs(shapes, dims=3, seed=1)
-    out = attention.deformable_attention_core_3d(value, spatial, locations, weights)
-    assert out.shape == (2, 5, 2 * 3)
-    torch.testing.assert_close(out, naive_core(value, shapes, locations, weights), rtol=1e-12, atol=1e-12)
-
-
-def test_core_3d_axis_order():
-    X, Y, Z = 5, 3, 4
-    volume = torch.zeros(X, Y, Z)
-    volume[2, 0, 1] = 7.0
-    value = volume.reshape(1, X * Y * Z, 1, 1)  # x-major: index 2·12 + 0·4 + 1 = 25
-    assert value[0, 25, 0, 0] == 7.0
-
-    def at(i, j, k):  # sample at the centre of voxel (i, j, k)
-        loc = torch.tensor([(i + 0.5) / X, (j + 0.5) / Y, (k + 0.5) / Z]).view(1, 1, 1, 1, 1, 3)
-        return attention.deformable_attention_core_3d(value, torch.tensor([[X, Y, Z]]), loc, torch.ones(1, 1, 1, 1, 1)).item()
-
-    assert at(2, 0, 1) == pytest.approx(7.0)
-    assert at(1, 0, 2) == 0.0  # the transposed voxel (z, y, x) is inside the grid and empty
-    assert at(2, 0, 0) == 0.0 and at(2, 1, 1) == 0.0 and at(3, 0, 1) == 0.0  # neighbours
-    # Half a voxel towards +z: trilinear gives half the value.
-    loc = torch.tensor([2.5 / X, 0.5 / Y, 2.0 / Z]).view(1, 1, 1, 1, 1, 3)
-    half = attention.deformable_attention_core_3d(value, torch.tensor([[X, Y, Z]]), loc, torch.ones(1, 1, 1, 1, 1))
-    assert half.item() == pytest.approx(3.5)
-
-
-def test_core_3d_far_outside_is_zero():
-    value, spatial, locations, weights = random_core_inputs([(4, 3, 2)], dims=3)
-    locations[..., 1] = 1.7  # y outside, x and z inside
-    assert attention.deformable_attention_core_3d(value, spatial, locations, weights).abs().max() == 0.0
-
-
-def test_core_3d_gradcheck():
-    value, spatial, locations, weights = random_core_inputs(
-        [(3, 2, 4), (2, 3, 2)], 3, N=1, Lq=2, M=2, P=2, D=2, low=-0.1, high=1.1, seed=4
-    )
-    inputs = tuple(t.requires_grad_() for t in (value, locations, weights))
-    assert torch.autograd.gradcheck(lambda v, loc, w: attention.deformable_attention_core_3d(v, spatial, loc, w), inputs)
 
 
 # ----------------------------------------------------------------------------------------
@@ -374,6 +197,14 @@ def test_cross_attention_rejects_bad_features():
         attn(query, pos, points, [features[:, :1]], one_frame)  # a list of levels: the model has one map
 
 
+def test_attention_layers_refuse_an_unknown_core():
+    for make in (attention.DeformableCrossAttention, attention.DeformableSelfAttention3D, attention.CrossAttentionLayer,
+                 attention.SelfAttentionLayer):
+        with pytest.raises(ValueError, match=r"core must be one of \('reference', 'fast', 'compiled'\), got 'cuda'"):
+            make(d=8, heads=2, core="cuda")
+    assert {attention.DeformableSelfAttention3D(d=8, heads=2, core=core).core for core in CORES} == set(CORES)
+
+
 # ----------------------------------------------------------------------------------------
 # Eq. 5: 3D deformable self-attention
 
@@ -482,7 +313,7 @@ def test_self_attention_layer():
 
 
 def test_dropout_drops_p_and_scales_the_rest():
-    drop = attention.Dropout(0.1).train()
+    drop = Dropout(0.1).train()
     x = torch.randn(1000, 1000, dtype=torch.float64, requires_grad=True)
     torch.manual_seed(0)
     y = drop(x)
@@ -499,6 +330,6 @@ def test_dropout_drops_p_and_scales_the_rest():
 
 def test_dropout_is_the_identity_in_eval_mode_and_at_p_0():
     x = torch.randn(7, 5)
-    assert attention.Dropout(0.5).eval()(x) is x and attention.Dropout(0.0).train()(x) is x
+    assert Dropout(0.5).eval()(x) is x and Dropout(0.0).train()(x) is x
     with pytest.raises(ValueError, match="p must lie in"):
-        attention.Dropout(1.0)
+        Dropout(1.0)

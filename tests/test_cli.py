@@ -99,3 +99,26 @@ def test_demo_runs_one_thread_unless_told_otherwise(monkeypatch):
     finally:
         torch.set_num_threads(before)
     assert cli.build_parser().parse_args(["demo"]).threads == 1
+
+
+@pytest.mark.parametrize("option, core", [([], "reference"), (["--attention-core", "compiled"], "compiled")])
+def test_train_attention_core_sets_the_model_option(monkeypatch, option, core):
+    """--attention-core is VoxFormerConfig.attention_core through TrainConfig.model_options; left out, the
+    preset's core (tiny: the readable reference)."""
+    from voxformer_edu import train
+
+    seen = {}
+    monkeypatch.setattr(train, "train", lambda cfg, **kwargs: seen.setdefault("cfg", cfg))
+    argv = ["train", "--model", "voxformer-s", "--dataset", "d", "--train-sequences", "00", "--stage1-checkpoint", "s.pt"]
+    assert cli.main([*argv, *option]) == 0
+    assert seen["cfg"].model_options == ({"attention_core": core} if option else {})
+    assert train.configured_model(seen["cfg"]).attention_core == core
+
+
+def test_train_attention_core_is_for_voxformer_only(capsys):
+    code = cli.main(["train", "--model", "lmscnet", "--dataset", "d", "--train-sequences", "00",
+                     "--attention-core", "fast"])
+    assert code == 2 and "--attention-core applies to --model voxformer-s and voxformer-t only" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--model", "voxformer-s", "--dataset", "d", "--train-sequences", "00", "--attention-core", "cuda"])
+    assert "argument --attention-core: invalid choice: 'cuda'" in capsys.readouterr().err

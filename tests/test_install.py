@@ -1,6 +1,6 @@
 """A wheel install works away from the repository: the package carries the bundled sample,
-the real frame, the committed checkpoints and the ablation results, and `voxformer-edu demo`
-runs from another folder."""
+the real frame, the committed checkpoints, the ablation results and the compiled attention
+core's source, and `voxformer-edu demo` runs from another folder."""
 
 import os
 import subprocess
@@ -24,6 +24,7 @@ def test_wheel_runs_the_demo_from_another_folder(tmp_path):
                            cwd=work, capture_output=True, text=True, check=True)
     assert Path(where.stdout.strip()) == site / "voxformer_edu"  # the installed copy, not the repository
     assert (site / "voxformer_edu" / "results" / "ablations.json").is_file()  # what notebook 08 reads
+    assert (site / "voxformer_edu" / "ops" / "csrc" / "deformable_core.cpp").is_file()  # the "compiled" attention core
     run = subprocess.run([sys.executable, "-m", "voxformer_edu", "demo", "--out", "out"], env=env, cwd=work,
                          capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]

@@ -100,7 +100,11 @@ def test_presets():
     assert tiny.output_shape == (128, 128, 16) and VoxFormerConfig.tiny(temporal=True).n_frames == 5
     small = VoxFormerConfig.small()
     assert (small.query_grid, small.queries.voxel_size, small.output_shape) == ((128, 128, 16), 0.4, (128, 128, 16))
-    assert {**small.__dict__, "query_grid": None} == {**tiny.__dict__, "query_grid": None}  # tiny's widths
+    assert {**small.__dict__, "query_grid": None, "attention_core": None} == \
+        {**tiny.__dict__, "query_grid": None, "attention_core": None}  # tiny's widths
+    # the notebooks' tiny model runs the readable core, the trained presets the fast one
+    assert (tiny.attention_core, small.attention_core, paper.attention_core) == ("reference", "fast", "fast")
+    assert VoxFormerConfig.lite0().attention_core == VoxFormerConfig().attention_core == "fast"
     assert VoxFormerConfig.small(temporal=True).frame_offsets == OFFSETS_T
 
 
@@ -113,11 +117,42 @@ def test_presets():
         ({"frame_offsets": (-3, 0)}, "start with 0"),
         ({"proposals": "sparse"}, "proposals must be one of"),
         ({"n_self": -1}, "n_self must be an int >= 0"),
+        ({"attention_core": "cuda"},
+         r"VoxFormerConfig: attention_core must be one of \('reference', 'fast', 'compiled'\), got 'cuda'"),
     ],
 )
 def test_inconsistent_config_is_refused(overrides, message):
     with pytest.raises(ValueError, match=message):
         VoxFormer(VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, **overrides}))
+
+
+def _graph_nodes(tensor) -> set[str]:
+    """The names of every autograd node behind `tensor`."""
+    seen, todo = set(), [tensor.grad_fn]
+    while todo:
+        node = todo.pop()
+        if node is not None and node not in seen:
+            seen.add(node)
+            todo.extend(next_node for next_node, _ in node.next_functions)
+    return {node.name() for node in seen}
+
+
+def test_the_configured_attention_core_runs_in_every_layer():
+    # The same weights with the readable and the fast core: the layers hold the config's core,
+    # its autograd node is in the graph, and the logits agree up to float32 rounding.
+    images, P2, Tr, l2f = inputs(VoxFormerConfig.tiny(), B=1)
+    m_out = random_m_out(1, [0.02])
+    node = {"reference": "GridSampler3DBackward0", "fast": "_DeformableAttentionCoreBackward"}
+    logits = {}
+    for core in ("reference", "fast"):
+        torch.manual_seed(0)
+        model = VoxFormer(VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "attention_core": core})).eval()
+        assert {layer.attn.core for layer in [*model.cross_layers, *model.self_layers]} == {core}
+        logits[core] = model(images, cam(P2, Tr, l2f), m_out)
+        nodes = _graph_nodes(logits[core])
+        assert {name for name in node.values() if name in nodes} == {node[core]}
+        assert core != "reference" or "GridSampler2DBackward0" in nodes  # the cross-attention's bilinear sampling
+    torch.testing.assert_close(logits["fast"], logits["reference"], rtol=1e-4, atol=1e-4)
 
 
 def test_voxel_centres_of_the_query_grid(tiny_s, paper_s):

@@ -1,14 +1,12 @@
 """Deformable attention: cross-attention to the images and 3D self-attention over the
 voxels (paper §3.4, Eq. 3, 4, 5).
 
-Eq. 3, the general deformable attention of one head at a reference point p::
-
-    DA(q, p, F) = Σ_s A_s W_s F(p + δp_s)
-
-The offsets δp_s and the weights A_s are predicted from the query q by two linear layers,
-A_s is a softmax over the sampled points, W_s F is a value projection of the features,
-and F(·) reads the features by bilinear (2D) or trilinear (3D) interpolation. With M
-heads, each head does this on its own D = d / M channels and the heads are concatenated.
+Eq. 3, the general deformable attention DA(q, p, F), is `attention_core`'s op (written out
+in `attention_core.deformable_attention_core_reference`). The layers here predict its inputs:
+the offsets δp_s and the weights A_s from the query q by two linear layers (A_s a softmax over
+the sampled points), and the values W_s F by a projection of the features; with M heads, each
+head works on its own D = d / M channels. Which implementation of Eq. 3 runs is the layers'
+`core` (`VoxFormerConfig.attention_core`).
 
 - Eq. 4, `DeformableCrossAttention`: a proposal query attends to the image features
   around the projections of its voxel centre, one per frame, and the results are
@@ -36,17 +34,23 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from voxformer_edu.attention_core import deformable_attention_core, deformable_attention_core_3d
+from voxformer_edu.attention_core import CORES, deformable_attention_core, deformable_attention_core_3d
 from voxformer_edu.geometry import Camera
 from voxformer_edu.grid import VoxelGrid
+from voxformer_edu.ops import Dropout
 
 __all__ = [
     "deformable_attention_core", "deformable_attention_core_3d", "DeformableCrossAttention",
-    "DeformableSelfAttention3D", "Dropout", "FeedForward", "CrossAttentionLayer", "SelfAttentionLayer",
+    "DeformableSelfAttention3D", "FeedForward", "CrossAttentionLayer", "SelfAttentionLayer",
 ]
 
 # ----------------------------------------------------------------------------------------
 # Eq. 4: deformable cross-attention over the hit views
+
+
+def _check_core_name(core: str) -> None:
+    if core not in CORES:
+        raise ValueError(f"core must be one of {CORES}, got {core!r}")
 
 
 def _ring_offsets(heads: int, points: int) -> Tensor:
@@ -70,11 +74,13 @@ class DeformableCrossAttention(nn.Module):
     and fully batched, at the cost of sampling the missed views too.
     """
 
-    def __init__(self, d: int = 128, heads: int = 8, points: int = 8):
+    def __init__(self, d: int = 128, heads: int = 8, points: int = 8, core: str = "fast"):
         super().__init__()
         if d % heads:
             raise ValueError(f"d={d} must be divisible by heads={heads}")
+        _check_core_name(core)
         self.d, self.heads, self.points = d, heads, points
+        self.core = core  # the implementation of Eq. 3 (`attention_core.CORES`)
         self.sampling_offsets = nn.Linear(d, heads * points * 2)  # δp, feature-map pixels
         self.attention_weights = nn.Linear(d, heads * points)  # A before the softmax
         self.value_proj = nn.Linear(d, d)  # W_s
@@ -144,6 +150,7 @@ class DeformableCrossAttention(nn.Module):
             torch.tensor([[Hf, Wf]], device=query.device),  # (L=1, 2) as (H, W)
             locations.reshape(B * T, Np, M, 1, P, 2),  # (B·T, Np, M, L=1, P, 2)
             weights.reshape(B * T, Np, M, 1, P),  # (B·T, Np, M, L=1, P)
+            core=self.core,
         )  # (B·T, Np, d)
         sampled = sampled.view(B, T, Np, d)  # (B, T, Np, d)
 
@@ -234,11 +241,13 @@ class DeformableSelfAttention3D(nn.Module):
     that image are not neighbours in space). Ours is truly 3D.
     """
 
-    def __init__(self, d: int = 128, heads: int = 8, points: int = 8):
+    def __init__(self, d: int = 128, heads: int = 8, points: int = 8, core: str = "fast"):
         super().__init__()
         if d % heads:
             raise ValueError(f"d={d} must be divisible by heads={heads}")
+        _check_core_name(core)
         self.d, self.heads, self.points = d, heads, points
+        self.core = core  # the implementation of Eq. 3 (`attention_core.CORES`)
         self.sampling_offsets = nn.Linear(d, heads * points * 3)  # δp, voxels
         self.attention_weights = nn.Linear(d, heads * points)  # A before the softmax
         self.value_proj = nn.Linear(d, d)  # W_s
@@ -294,7 +303,7 @@ class DeformableSelfAttention3D(nn.Module):
         # 4. Values, then Eq. 3 with trilinear sampling of the volume (one volume: L = 1).
         value = self.value_proj(x).view(B, N, M, d // M)  # (B, N, M, D)
         shapes = torch.tensor([[X, Y, Z]], device=x.device)  # (L=1, 3)
-        out = deformable_attention_core_3d(value, shapes, locations, weights)  # (B, N, d)
+        out = deformable_attention_core_3d(value, shapes, locations, weights, core=self.core)  # (B, N, d)
 
         # 5. Output projection.
         return self.output_proj(out)
@@ -302,35 +311,6 @@ class DeformableSelfAttention3D(nn.Module):
 
 # ----------------------------------------------------------------------------------------
 # The stage-2 layers: attention, residual, norm, feed-forward, norm (post-norm)
-
-
-class Dropout(nn.Module):
-    """Inverted dropout (each element zeroed with probability p, the rest scaled by 1/(1 - p)),
-    with a cheap mask: 16 random bits per element, drawn four elements to one 64-bit integer,
-    so p is rounded to a multiple of 1/65536 (0.1 becomes 6554/65536 = 0.100006). On a CPU
-    that is about 3x faster than `nn.Dropout`'s Bernoulli draws, which over the 262,144 voxels
-    of the self-attention layers cost as much as the attention itself. The mask kept for the
-    backward pass is bool (one byte per element). The draws come from torch's generator, so
-    seeding and a checkpoint's random state repeat them exactly.
-    """
-
-    def __init__(self, p: float = 0.1):
-        super().__init__()
-        if not 0 <= p < 1:
-            raise ValueError(f"Dropout: p must lie in [0, 1), got {p}")
-        self.p = p
-        self.threshold = -(2**15) + round(p * 2**16)  # int16 draws below it are dropped
-
-    def forward(self, x: Tensor) -> Tensor:
-        if not self.training or self.threshold == -(2**15):
-            return x
-        n = x.numel()
-        bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_(-(2**63), 2**63 - 1)
-        keep = bits.view(torch.int16)[:n].view(x.shape) >= self.threshold  # (*x.shape) bool
-        return torch.where(keep, x, 0.0).mul_(1 / (1 - self.p))
-
-    def extra_repr(self) -> str:
-        return f"p={self.p}"
 
 
 class FeedForward(nn.Module):
@@ -360,9 +340,10 @@ class CrossAttentionLayer(nn.Module):
     """One stage-2 cross-attention layer (Eq. 4), post-norm:
     x = LN(q + DCA(q)); out = LN(x + FFN(x))."""
 
-    def __init__(self, d: int = 128, heads: int = 8, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1):
+    def __init__(self, d: int = 128, heads: int = 8, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1,
+                 core: str = "fast"):
         super().__init__()
-        self.attn = DeformableCrossAttention(d, heads, points)
+        self.attn = DeformableCrossAttention(d, heads, points, core)
         self.dropout = Dropout(dropout)
         self.norm1 = _layer_norm(d)
         self.ffn = FeedForward(d, ffn_dim, dropout)
@@ -394,9 +375,10 @@ class SelfAttentionLayer(nn.Module):
     """One stage-2 3D self-attention layer (Eq. 5), post-norm:
     x = LN(f + DSA(f)); out = LN(x + FFN(x))."""
 
-    def __init__(self, d: int = 128, heads: int = 8, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1):
+    def __init__(self, d: int = 128, heads: int = 8, points: int = 8, ffn_dim: int = 256, dropout: float = 0.1,
+                 core: str = "fast"):
         super().__init__()
-        self.attn = DeformableSelfAttention3D(d, heads, points)
+        self.attn = DeformableSelfAttention3D(d, heads, points, core)
         self.dropout = Dropout(dropout)
         self.norm1 = _layer_norm(d)
         self.ffn = FeedForward(d, ffn_dim, dropout)

@@ -9,6 +9,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from voxformer_edu.attention_core import CORES
 from voxformer_edu.checkpoint import MODELS
 from voxformer_edu.train import CLASS_WEIGHTS, ConfigError, TrainConfig
 
@@ -72,6 +73,10 @@ def _train(args) -> int:
         "stage1_checkpoint": args.stage1_checkpoint, "proposals_dir": args.proposals,
         "class_weights": args.class_weights, "pretrained": args.pretrained,
     }
+    if args.attention_core is not None:  # a field of VoxFormer's config: an option of the model
+        if args.model not in ("voxformer-s", "voxformer-t"):
+            raise ValueError("--attention-core applies to --model voxformer-s and voxformer-t only")
+        given["model_options"] = {"attention_core": args.attention_core}
     # the tiny preset's recipe for "tiny", the paper's for the others; the model's size is `--preset` itself
     # (a preset the model's config does not have is refused by check_config, never replaced)
     recipe = train.TrainConfig.tiny if args.preset == "tiny" else train.TrainConfig.paper
@@ -197,6 +202,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="semantic models: Eq. 6's weights from SemanticKITTI's table or the training targets "
                    "(tiny: dataset, paper: semantickitti)")
     p.add_argument("--pretrained", default=None, help="VoxFormer, paper: local torchvision ResNet-50 weights (.pth)")
+    p.add_argument("--attention-core", default=None, choices=list(CORES),
+                   help="VoxFormer: the implementation of Eq. 3 in its config, equal up to float rounding: reference "
+                        "(grid_sample), fast (embedding_bag) or compiled (a C++ CPU kernel built on first use) "
+                        "(the preset's: tiny reference, the others fast)")
     p.add_argument("--device", default=None,
                    help="cpu, cuda or cuda:N (default: CUDA when available; torchrun: LOCAL_RANK)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader processes reading the images")

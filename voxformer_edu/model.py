@@ -55,6 +55,7 @@ from torch import Tensor
 
 from voxformer_edu import geometry, queries
 from voxformer_edu.attention import CrossAttentionLayer, SelfAttentionLayer
+from voxformer_edu.attention_core import CORES
 from voxformer_edu.backbone import ImageBackbone, ImageBackboneConfig
 from voxformer_edu.geometry import Camera
 from voxformer_edu.grid import BENCHMARK_GRID, QUERY_GRID, VoxelGrid
@@ -91,6 +92,9 @@ class VoxFormerConfig:
     n_classes: int = N_CLASSES  # empty + 19 semantic classes
     proposals: str = "occupancy"  # which queries attend to the images: Eq. 2's "occupancy" of M_out, or Table 4's
     # "dense" (every voxel) and "random" (as many voxels as M_out proposes, drawn uniformly; seeded 0 in eval mode)
+    attention_core: str = "fast"  # the implementation of Eq. 3 in every attention layer: "reference" (grid_sample,
+    # readable), "fast" (embedding_bag) or "compiled" (a C++ CPU kernel, "fast" where it cannot be built);
+    # equal up to float rounding (`attention_core`)
 
     @property
     def n_frames(self) -> int:
@@ -119,7 +123,8 @@ class VoxFormerConfig:
     def tiny(cls, temporal: bool = False) -> "VoxFormerConfig":
         """A model that trains a step in about a second on a laptop CPU: ResNet-18 at a
         quarter width, d = 32, a 64 x 64 x 8 query grid of 0.8 m voxels, one layer of each
-        attention, logits at 128 x 128 x 16 (train against `target_1_2`)."""
+        attention, logits at 128 x 128 x 16 (train against `target_1_2`); the readable
+        "reference" attention core, the one the notebooks explain."""
         return cls(
             backbone=ImageBackboneConfig.tiny(),
             query_grid=(64, 64, 8),
@@ -131,6 +136,7 @@ class VoxFormerConfig:
             ffn_dim=64,
             frame_offsets=OFFSETS_T if temporal else OFFSETS_S,
             output_shape=(128, 128, 16),
+            attention_core="reference",
         )
 
     @classmethod
@@ -139,8 +145,8 @@ class VoxFormerConfig:
         width, d = 32, 4 heads of 4 points, one layer of each attention) on the paper's
         128 x 128 x 16 queries of 0.4 m, one per voxel of stage 1's M_out, so a pole or a
         person is no longer smaller than its query; logits at 128 x 128 x 16 (train against
-        `target_1_2`), like LMSCNet*'s."""
-        return replace(cls.tiny(temporal), query_grid=QUERY_GRID.shape)
+        `target_1_2`), like LMSCNet*'s; the "fast" attention core."""
+        return replace(cls.tiny(temporal), query_grid=QUERY_GRID.shape, attention_core="fast")
 
     @classmethod
     def lite0(cls, temporal: bool = False) -> "VoxFormerConfig":
@@ -168,6 +174,8 @@ def check_config(config: VoxFormerConfig) -> None:
         raise ValueError(f"VoxFormerConfig: frame_offsets must start with 0 (the current frame), got {config.frame_offsets}")
     if config.proposals not in queries.STRATEGIES:
         raise ValueError(f"VoxFormerConfig: proposals must be one of {queries.STRATEGIES}, got {config.proposals!r}")
+    if config.attention_core not in CORES:
+        raise ValueError(f"VoxFormerConfig: attention_core must be one of {CORES}, got {config.attention_core!r}")
     for name in ("n_cross", "n_self"):
         if not isinstance(getattr(config, name), int) or getattr(config, name) < 0:
             raise ValueError(f"VoxFormerConfig: {name} must be an int >= 0 (0: no such layer), got {getattr(config, name)!r}")
@@ -234,10 +242,10 @@ class VoxFormer(nn.Module):
         self.backbone = ImageBackbone(c.backbone)
         self.queries = VoxelQueries(c.query_grid, c.d)
         self.cross_layers = nn.ModuleList(
-            CrossAttentionLayer(c.d, c.heads, c.points, c.ffn_dim, c.dropout) for _ in range(c.n_cross)
+            CrossAttentionLayer(c.d, c.heads, c.points, c.ffn_dim, c.dropout, c.attention_core) for _ in range(c.n_cross)
         )
         self.self_layers = nn.ModuleList(
-            SelfAttentionLayer(c.d, c.heads, c.points, c.ffn_dim, c.dropout) for _ in range(c.n_self)
+            SelfAttentionLayer(c.d, c.heads, c.points, c.ffn_dim, c.dropout, c.attention_core) for _ in range(c.n_self)
         )
         self.head = OutputHead(c.d, c.n_classes, c.output_shape)
         centres = c.queries.centres()  # (h, w, z, 3)

@@ -1,7 +1,8 @@
-// Eq. 3 of the paper, DA(q, p, F) = sum_s A_s W_s F(p + dp_s), as a compiled CPU kernel: the
-// optional fast path of voxformer_edu/attention_core.py (which documents the conventions and
-// keeps the pure-PyTorch paths). One loop over the points of every (sample, head): each point
-// reads the 2^dims cells around it, so nothing of size (points x channels) is ever stored.
+// The deformable attention core of the paper's Eq. 3 as a compiled CPU kernel: the "compiled" core
+// of voxformer_edu/attention_core.py, loaded by voxformer_edu/ops/compiled.py (Eq. 3 and its
+// conventions are written out in attention_core.deformable_attention_core_reference). One loop over
+// the points of every (sample, head): each point reads the 2^dims cells around it, so nothing of
+// size (points x channels) is ever stored.
 //
 //   value      (N, S, M, D)          L maps, each flattened (2D: row-major, 3D: x-major), concatenated
 //   shapes     (L, dims) int64       (H, W) per 2D map, (X, Y, Z) per 3D volume
