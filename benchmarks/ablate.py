@@ -3,14 +3,17 @@ variant trained on the same data with the same schedule and seeds, scored on the
 sequences, and timed per training step.
 
     python benchmarks/ablate.py --dataset data/synth --stage1-checkpoint checkpoints/stage1_tiny/model.pt \\
-        --seeds 0 1 [--variants voxformer_s no_self_attention ...] [--steps 400] [--runs runs/ablations]
+        --seeds 0 1 [--variants voxformer_s no_self_attention ...] [--steps 400] [--runs runs/ablations] \\
+        [--attention-core compiled]
     python benchmarks/ablate.py --collect [--runs runs/ablations]      # gather what is done
-    python benchmarks/ablate.py --retime [--variants ...]      # time the finished runs' steps again, alone
+    python benchmarks/ablate.py --retime [--variants ...] [--attention-core compiled]  # time the finished runs' steps again
     python benchmarks/ablate.py --dataset data_samples --train-sequences 00 --val-sequences 00 \
         --preset tiny --steps 2 --repeats 1 --runs /tmp/ablations --results /tmp/ablations.json  # a try-out
 
-Each (variant, seed) trains into RUNS/VARIANT/seed_S, one thread, with the attention core that
-VOXFORMER_EDU_KERNEL picks (recorded in the result): resumed from its checkpoint.pt when one is
+Each (variant, seed) trains into RUNS/VARIANT/seed_S, one thread, with its preset's attention
+core or `--attention-core` (`VoxFormerConfig.attention_core`, recorded in the result as
+"attention_core"; a result.json that records a "kernel" instead, "torch" or "compiled", ran the
+"fast" or the "compiled" core): resumed from its checkpoint.pt when one is
 there (a stopped run continues bit for bit), scored when its model.pt is there, skipped when
 its result.json is. A run's result.json holds the command and commit that made it, its scores
 per range (fractions in [0, 1]), the median time of one training step, the peak memory of the
@@ -31,23 +34,26 @@ LMSCNet* at paper size; and raw-depth M_in itself (no training, no semantics).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
 from measure import in_child, machine
 
-from voxformer_edu import attention_core, data, evaluation, export, files, kitti, metrics, pipeline, train
+from voxformer_edu import checkpoint, data, evaluation, export, files, kitti, metrics, pipeline, train
+from voxformer_edu.attention_core import CORES
 
 REPO = Path(__file__).resolve().parent.parent
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", *(f"{i:02d}" for i in range(10, 44)))  # the 400 labelled frames
 VAL_SEQUENCES = ("08", "09")  # generated with seed 2, like checkpoints/validation.json's
 RANGES = ("12.8", "25.6", "51.2")
+KERNEL_CORES = {"torch": "fast", "compiled": "compiled"}  # the "kernel" of a result.json -> the attention core it ran
 
 
 @dataclass(frozen=True)
@@ -57,7 +63,7 @@ class Variant:
     description: str
     model: str = "voxformer-s"  # a key of checkpoint.MODELS; None: not trained (raw depth)
     preset: str = "small"
-    options: dict = field(default_factory=dict)  # TrainConfig.model_options
+    options: dict = field(default_factory=dict)  # fields of the model config to replace (the section's options)
     proposals: str = "m_out"  # VoxFormer's M_out source: "m_out" (stage 1) or "m_in" (raw depth, no correction)
 
 
@@ -136,9 +142,35 @@ def table(payload: dict) -> str:
     return "\n".join(lines)
 
 
+def _settings(v: Variant) -> set[str]:
+    """The settings of the variant's model section (`train.SECTIONS`)."""
+    return {f.name for f in dataclasses.fields(train.SECTIONS[v.model])}
+
+
 def preset(v: Variant, args) -> str:
-    """The variant's preset, or `--preset` for the VoxFormer variants (a quick run at "tiny")."""
-    return args.preset if args.preset and v.model in ("voxformer-s", "voxformer-t") else v.preset
+    """The variant's preset, or `--preset` for the VoxFormer variants, the ones that read M_out
+    (a quick run at "tiny")."""
+    return args.preset if args.preset and "m_out" in _settings(v) else v.preset
+
+
+def section(v: Variant, preset_name: str, core: str | None, m_out: str | None = None) -> train.ModelTraining:
+    """The variant's model section at `preset_name`: Eq. 6's weights from the training targets,
+    its options, the attention core `core` where its model has attention (None: the preset's),
+    and M_out from `m_out` where it reads M_out."""
+    config = checkpoint.model_config(v.model, preset_name)
+    options = {**v.options, **({"attention_core": core} if core is not None and hasattr(config, "attention_core") else {})}
+    source = {"m_out": m_out} if m_out is not None and "m_out" in _settings(v) else {}
+    return train.recipe(v.model, preset_name, options=options, class_weights="dataset", **source)
+
+
+def attention_core_of(v: Variant, preset_name: str, core: str | None) -> str | None:
+    """The attention core the variant runs (None: a model without attention)."""
+    return getattr(section(v, preset_name, core).model_config(), "attention_core", None)
+
+
+def recorded_core(entry: dict) -> str | None:
+    """The attention core a result.json says its run used."""
+    return entry["attention_core"] if "attention_core" in entry else KERNEL_CORES.get(entry.get("kernel"))
 
 
 def train_config(name: str, seed: int, args, run: Path) -> train.TrainConfig:
@@ -146,13 +178,11 @@ def train_config(name: str, seed: int, args, run: Path) -> train.TrainConfig:
     warm-up of a twelfth of the steps, then cosine; batch 1; Eq. 6's weights from the
     training targets) at `args.steps`."""
     v = VARIANTS[name]
-    source = ({"proposals_dir": str(Path(args.runs) / "raw_depth_proposals")} if v.proposals == "m_in"
-              else {"stage1_checkpoint": str(args.stage1_checkpoint)})
+    m_out = str(Path(args.runs) / "raw_depth_proposals") if v.proposals == "m_in" else str(args.stage1_checkpoint)
     return train.TrainConfig(
-        model=v.model, preset=preset(v, args), dataset=str(args.dataset), train_sequences=tuple(args.train_sequences),
-        val_sequences=(), steps=args.steps, batch_size=1, lr=1e-3, warmup_steps=max(1, round(args.steps / 12)),
-        seed=seed, checkpoint_every=50, out=str(run), class_weights="dataset", model_options=dict(v.options),
-        **(source if v.model != "lmscnet" else {}))
+        model=section(v, preset(v, args), args.attention_core, m_out), dataset=str(args.dataset),
+        train_sequences=tuple(args.train_sequences), val_sequences=(), steps=args.steps, batch_size=1, lr=1e-3,
+        warmup_steps=max(1, round(args.steps / 12)), seed=seed, checkpoint_every=50, out=str(run))
 
 
 def scores(results: dict) -> dict:
@@ -169,12 +199,13 @@ def raw_depth_scores(args) -> dict:
     return {r: {**s, "miou": None} for r, s in result.items()}
 
 
-def step_cost(name: str, preset_name: str, repeats: int) -> dict:
-    """Median training-step time (s) and peak memory (MiB) of a variant, on the sample."""
+def step_cost(name: str, preset_name: str, repeats: int, core: str | None = None) -> dict:
+    """Median training-step time (s) and peak memory (MiB) of a variant, on the sample, with
+    the attention core `core` (None: the preset's)."""
     import bench_step  # the benchmark of one step, beside this script
 
     v = VARIANTS[name]
-    config = train.configured_model(train.TrainConfig(model=v.model, preset=preset_name, model_options=dict(v.options)))
+    config = section(v, preset_name, core).model_config()
     return bench_step.step_cost(v.model, config, repeats, m_in_proposals=v.proposals == "m_in")
 
 
@@ -185,7 +216,8 @@ def write_json(path, obj) -> None:
 
 def timed_step(name: str, preset_name: str, args) -> dict:
     """The result.json keys of a variant's step cost, measured in a fresh process (no memory reused)."""
-    cost = in_child(__file__, "--child", name, "--preset", preset_name, "--repeats", str(args.repeats))
+    core = ["--attention-core", args.attention_core] if args.attention_core else []
+    cost = in_child(__file__, "--child", name, "--preset", preset_name, "--repeats", str(args.repeats), *core)
     if "error" in cost:
         raise SystemExit(f"{name}: timing the step {cost['error']}")
     return {"step_seconds": round(cost["step"], 3), "peak_memory_mib": round(cost["peak"], 1),
@@ -213,8 +245,8 @@ def run_one(name: str, seed: int, args) -> Path:
             entry["train_seconds"] = None if resume else round(time.perf_counter() - t0, 1)  # a resumed run: unknown
         entry["ranges"] = scores(evaluation.evaluate_checkpoint(run / "model.pt", args.dataset, args.val_sequences,
                                                                 device="cpu"))
-        entry.update(timed_step(name, cfg.preset, args), steps=cfg.steps, preset=cfg.preset,
-                     kernel=attention_core.kernel())
+        entry.update(timed_step(name, cfg.model.preset, args), steps=cfg.steps, preset=cfg.model.preset,
+                     attention_core=attention_core_of(v, cfg.model.preset, args.attention_core))
     write_json(result, entry)
     return result
 
@@ -226,10 +258,11 @@ def retime(name: str, args) -> None:
     entries = [json.loads(p.read_text()) for p in paths]
     if not entries or VARIANTS[name].model is None:
         return
-    kernels = {entry["kernel"] for entry in entries} | {attention_core.kernel()}
-    if len(kernels) > 1:
-        raise SystemExit(f"{name}: its runs were timed with the {sorted(kernels)} attention cores; "
-                         "set VOXFORMER_EDU_KERNEL to the one in their result.json")
+    now = attention_core_of(VARIANTS[name], entries[0]["preset"], args.attention_core)
+    cores = {recorded_core(entry) for entry in entries}
+    if now is not None and cores != {now}:
+        raise SystemExit(f"{name}: its runs used the {sorted(map(str, cores))} attention core(s), the retiming "
+                         f"{now!r}; pass --attention-core with the one of their result.json")
     cost = timed_step(name, entries[0]["preset"], args)
     for path, entry in zip(paths, entries):
         entry.update(cost, retimed_by=args.command)
@@ -281,6 +314,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--steps", type=int, default=400, help="optimiser steps of every run (400)")
     parser.add_argument("--preset", default=None, help="the VoxFormer variants' preset (default: small)")
+    parser.add_argument("--attention-core", default=None, choices=CORES,
+                        help="the VoxFormer variants' implementation of Eq. 3 (default: the preset's)")
     parser.add_argument("--repeats", type=int, default=5, help="timed steps per variant (median)")
     parser.add_argument("--runs", default="runs/ablations", help="folder of the runs")
     parser.add_argument("--results", default=str(REPO / "results" / "ablations.json"))
@@ -292,7 +327,7 @@ def main(argv: list[str] | None = None) -> None:
     args.command = " ".join(["python", "benchmarks/ablate.py", *(sys.argv[1:] if argv is None else argv)])
     torch.set_num_threads(1)
     if args.child:  # a fresh process per timing: no memory reused from the training
-        print(json.dumps(step_cost(args.child, args.preset, args.repeats)))
+        print(json.dumps(step_cost(args.child, args.preset, args.repeats, args.attention_core)))
         return
     if args.retime:
         for name in args.variants:

@@ -47,7 +47,7 @@ def test_predict_stage1_writes_m_out(proposals):
 
 def test_predict_stage2_then_evaluate(proposals, stage2, tmp_path, capsys):
     state = torch.load(stage2, weights_only=True)
-    assert state["kind"] == "voxformer-s" and state["train_config"]["class_weights"] == "dataset"  # the tiny preset's
+    assert state["kind"] == "voxformer-s" and state["train_config"]["model"]["class_weights"] == "dataset"  # tiny's recipe
     out = tmp_path / "pred"
     assert cli.main(["predict", "--checkpoint", str(stage2), "--proposals", str(proposals),
                      "--dataset", str(SAMPLE), "--sequences", "00", "--out", str(out), "--device", "cpu"]) == 0

@@ -9,6 +9,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from voxformer_edu.attention_core import CORES
 from voxformer_edu.checkpoint import MODELS
 from voxformer_edu.train import CLASS_WEIGHTS, ConfigError, TrainConfig
 
@@ -64,9 +65,13 @@ def _train(args) -> int:
     # The model's section: the preset's recipe, then every model option given on the command line.
     if args.stage1_checkpoint is not None and args.proposals is not None:
         raise ValueError("give one source of M_out, --stage1-checkpoint or --proposals, not both")
+    kind = args.model or "occupancy"
     model = {"m_out": args.stage1_checkpoint or args.proposals, "pos_weight": args.pos_weight,
              "class_weights": args.class_weights, "pretrained": args.pretrained}
-    kind = args.model or "occupancy"
+    if args.attention_core is not None:  # a field of VoxFormer's config: an option of the model
+        if not kind.startswith("voxformer"):
+            raise ValueError("--attention-core applies to --model voxformer-s and voxformer-t only")
+        model["options"] = {"attention_core": args.attention_core}
     try:
         section = train.recipe(kind, args.preset, **{k: v for k, v in model.items() if v is not None})
     except ConfigError as exc:  # a model option the model does not have: name the option
@@ -205,6 +210,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="semantic models: Eq. 6's weights from SemanticKITTI's table or the training targets "
                    "(tiny: dataset, paper: semantickitti)")
     p.add_argument("--pretrained", default=None, help="VoxFormer, paper: local torchvision ResNet-50 weights (.pth)")
+    p.add_argument("--attention-core", default=None, choices=list(CORES),
+                   help="VoxFormer: the implementation of Eq. 3 in its config, equal up to float rounding: reference "
+                        "(grid_sample), fast (embedding_bag) or compiled (a C++ CPU kernel built on first use) "
+                        "(the preset's: tiny reference, the others fast)")
     p.add_argument("--device", default=None,
                    help="cpu, cuda or cuda:N (default: CUDA when available; torchrun: LOCAL_RANK)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader processes reading the images")
