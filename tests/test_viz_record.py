@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from voxformer_edu import geometry, kitti, record, viz, voxels
+from voxformer_edu import drawing, geometry, kitti, record, viz
 from voxformer_edu.grid import VoxelGrid
 
 
@@ -46,7 +46,7 @@ def test_bev_image_pixels_are_the_highest_voxel_class():
     assert img.shape == (N, N, 3) and img.dtype == np.uint8
     # pixel (r, c) shows column (x, y) = (X - 1 - r, Y - 1 - c)
     np.testing.assert_array_equal(img[N - 1 - 2, N - 1 - 5], kitti.CLASS_COLORS[CAR])
-    np.testing.assert_array_equal(img[N - 1 - 4, N - 1 - 1], voxels.IGNORED_COLOR)
+    np.testing.assert_array_equal(img[N - 1 - 4, N - 1 - 1], drawing.IGNORED_COLOR)
     np.testing.assert_array_equal(img[0, 0], kitti.CLASS_COLORS[ROAD])  # largest x and y: top left
     np.testing.assert_array_equal(img[N - 1, N - 1], viz.BACKGROUND_COLOR)  # empty column
     assert (np.all(img == viz.BACKGROUND_COLOR, axis=-1)).sum() == N * N - 4
@@ -59,7 +59,7 @@ def test_bev_image_hide_ignored_shows_the_voxel_below():
 
 def test_bev_image_of_bool_grid_uses_occupied_colour():
     img = viz.bev_image(small_grid() > 0, background=(0, 0, 0))
-    np.testing.assert_array_equal(img[N - 1 - 2, N - 1 - 5], voxels.OCCUPIED_COLOR)
+    np.testing.assert_array_equal(img[N - 1 - 2, N - 1 - 5], drawing.OCCUPIED_COLOR)
     np.testing.assert_array_equal(img[N - 1, N - 1], (0, 0, 0))
 
 
@@ -70,7 +70,7 @@ def test_side_image_shows_the_voxel_nearest_the_right_side():
     np.testing.assert_array_equal(img[4 - 1 - 1, 2], kitti.CLASS_COLORS[ROAD])  # (2, 6, 1): only voxel at x=2, z=1
     np.testing.assert_array_equal(img[4 - 1 - 2, 2], kitti.CLASS_COLORS[CAR])
     np.testing.assert_array_equal(img[4 - 1 - 1, 4], kitti.CLASS_COLORS[VEGETATION])
-    np.testing.assert_array_equal(img[0, 4], voxels.IGNORED_COLOR)
+    np.testing.assert_array_equal(img[0, 4], drawing.IGNORED_COLOR)
     np.testing.assert_array_equal(img[0, 0], viz.BACKGROUND_COLOR)
 
 
@@ -83,26 +83,26 @@ def test_side_image_nearest_voxel_hides_the_one_behind():
 
 def test_occupied_voxels_centres_match_geometry():
     g = small_grid()
-    centres, labels = voxels.occupied_voxels(g)
+    centres, labels = drawing.occupied_voxels(g)
     idx = np.argwhere(g > 0)
     full = VoxelGrid(g.shape, 1.6, kitti.VOX_ORIGIN).centres()
     np.testing.assert_allclose(centres, full[idx[:, 0], idx[:, 1], idx[:, 2]], rtol=1e-6)
     np.testing.assert_array_equal(labels, g[g > 0])
-    centres, labels = voxels.occupied_voxels(g, hide_ignored=True)
+    centres, labels = drawing.occupied_voxels(g, hide_ignored=True)
     assert len(centres) == 5 and kitti.IGNORE not in labels
-    centres, labels = voxels.occupied_voxels(g > 0)
+    centres, labels = drawing.occupied_voxels(g > 0)
     assert labels is None and len(centres) == 6
 
 
 @pytest.mark.parametrize("shape, size", [((256, 256, 32), 0.2), ((128, 128, 16), 0.4), ((N, N, 4), 1.6)])
 def test_grid_of_an_array_shape(shape, size):
-    assert voxels.grid_of(shape).voxel_size == pytest.approx(size)
-    assert voxels.grid_of(shape).origin == kitti.VOX_ORIGIN
+    assert drawing.grid_of(shape).voxel_size == pytest.approx(size)
+    assert drawing.grid_of(shape).origin == kitti.VOX_ORIGIN
 
 
 def test_grid_of_rejects_a_grid_off_the_volume():
     with pytest.raises(ValueError, match="not proportioned"):
-        voxels.grid_of((256, 128, 32))
+        drawing.grid_of((256, 128, 32))
 
 
 # ----------------------------------------------------------------------------------------
@@ -150,7 +150,7 @@ def test_voxels_3d_caps_the_count_deterministically():
     ax = viz.voxels_3d(g, max_voxels=10)
     xs, ys, zs = ax.collections[0]._offsets3d
     assert len(xs) == 10
-    centres, _ = voxels.occupied_voxels(g)
+    centres, _ = drawing.occupied_voxels(g)
     np.testing.assert_allclose([xs[0], ys[0], zs[0]], centres[0])  # the first and last are kept
     np.testing.assert_allclose([xs[-1], ys[-1], zs[-1]], centres[-1])
     again = viz.voxels_3d(g, max_voxels=10).collections[0]._offsets3d
@@ -280,7 +280,7 @@ def test_recording_boxes_match_the_grid(recording):
     n_all = int((prediction > 0).sum())
     assert component_values(path, "world/prediction", "Boxes3D:class_ids") == [CAR] * n_car  # 255 not drawn
     centres = np.array(component_values(path, "world/prediction", "Boxes3D:centers"))
-    expected, _ = voxels.occupied_voxels(prediction, hide_ignored=True)
+    expected, _ = drawing.occupied_voxels(prediction, hide_ignored=True)
     np.testing.assert_allclose(centres, expected, rtol=1e-6)
     np.testing.assert_allclose(component_values(path, "world/prediction", "Boxes3D:half_sizes"), [[0.2] * 3])
     assert len(component_values(path, "world/m_in", "Boxes3D:centers")) == n_all
@@ -411,9 +411,9 @@ def test_observed_only_empties_the_unscored_voxels():
     g = small_grid()
     target = np.zeros_like(g)
     target[2, 5, 2] = kitti.IGNORE
-    scored = voxels.observed_only(g, target)
+    scored = drawing.observed_only(g, target)
     assert scored[2, 5, 2] == 0 and scored[2, 5, 0] == ROAD and scored.dtype == g.dtype
-    assert not voxels.observed_only(g > 0, target)[2, 5, 2]
+    assert not drawing.observed_only(g > 0, target)[2, 5, 2]
 
 
 def test_bev_share_image_is_the_column_share():

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from voxformer_edu import (  # noqa: E402
-    depth, files, geometry, kitti, lidar, metrics, pipeline, record, resources, viz, voxels,
+    depth, drawing, files, geometry, kitti, lidar, metrics, pipeline, record, resources, viz,
 )
 from voxformer_edu.data import SemanticKittiSSC  # noqa: E402
 
@@ -112,11 +112,11 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
             picked = attention_queries(centres, samples["hit"][0][mask].numpy())
             picked_pixels = samples["pixels"][0][mask][picked].numpy()  # (n, M, P, 2)
             _log_attention(rec, centres[picked], picked_pixels, samples["weights"][0][mask][picked].numpy())
-            rec.log_voxels("world/prediction", voxels.observed_only(prediction, target))
+            rec.log_voxels("world/prediction", drawing.observed_only(prediction, target))
             rec.log_voxels("world/prediction_unscored", np.where(target == kitti.IGNORE, prediction, 0).astype(np.uint8))
             rec.log_voxels("world/ground_truth", target)
             for name, grid in metrics.voxel_errors(prediction, target).items():
-                rec.log_voxels(f"world/errors/{name}", grid, color=voxels.ERROR_COLORS[name])
+                rec.log_voxels(f"world/errors/{name}", grid, color=drawing.ERROR_COLORS[name])
 
             if i == 0:
                 references, _ = geometry.project_to_image(centres[picked], P2, Tr)  # (n, 2) pixels

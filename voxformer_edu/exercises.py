@@ -32,7 +32,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from voxformer_edu import depth, geometry, kitti, losses, metrics, queries, voxels
+from voxformer_edu import depth, drawing, geometry, kitti, losses, metrics, queries
 from voxformer_edu.attention import deformable_attention_core
 
 __all__ = ["RIGHT", "WRONG", "SAVED", "MIN_WORDS", "check", "explain", "checked_names", "question_names",
@@ -168,7 +168,7 @@ def _class_iou(confusion, c) -> float:
 def _unscored_share(prediction, target) -> float:
     """7.2: the share of a prediction's occupied voxels whose target is 255 (never scored)."""
     prediction = np.asarray(prediction)
-    scored = voxels.observed_only(prediction, target)
+    scored = drawing.observed_only(prediction, target)
     return float(1 - (scored != 0).sum() / (prediction != 0).sum())
 
 

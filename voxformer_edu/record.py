@@ -43,7 +43,7 @@ from rerun.chunk import RrdReader
 from voxformer_edu.geometry import split_projection
 from voxformer_edu.grid import VoxelGrid
 from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES
-from voxformer_edu.voxels import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, grid_of, occupied_voxels
+from voxformer_edu.drawing import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, grid_of, occupied_voxels
 
 __all__ = ["WORLD", "NOTEBOOK_ASSET_VARIABLE", "class_annotations", "look_at", "CHASE_VIEW", "TOP_VIEW", "blueprint",
            "Recorder", "show", "read_entities", "read_blueprint"]

@@ -34,7 +34,7 @@ from mpl_toolkits.axes_grid1 import make_axes_locatable
 
 from voxformer_edu.grid import VoxelGrid
 from voxformer_edu.kitti import CLASS_COLORS, CLASS_NAMES, IGNORE, N_CLASSES
-from voxformer_edu.voxels import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, drawn_voxels, grid_of, occupied_voxels
+from voxformer_edu.drawing import IGNORED_COLOR, OCCUPIED_COLOR, check_voxel_grid, drawn_voxels, grid_of, occupied_voxels
 
 __all__ = [
     "BACKGROUND_COLOR", "UNSCORED_COLOR", "show_image", "show_depth", "occupancy_by_truth", "bev_image", "side_image",
