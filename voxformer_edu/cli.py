@@ -69,14 +69,14 @@ def _train(args) -> int:
     model = {"m_out": args.stage1_checkpoint or args.proposals, "pos_weight": args.pos_weight,
              "class_weights": args.class_weights, "pretrained": args.pretrained}
     if args.attention_core is not None:  # a field of VoxFormer's config: an option of the model
-        if not kind.startswith("voxformer"):
+        if not hasattr(train.recipe(kind, args.preset).model_config(), "attention_core"):
             raise ValueError("--attention-core applies to --model voxformer-s and voxformer-t only")
         model["options"] = {"attention_core": args.attention_core}
     try:
         section = train.recipe(kind, args.preset, **{k: v for k, v in model.items() if v is not None})
     except ConfigError as exc:  # a model option the model does not have: name the option
         raise ValueError(f"{_option(exc.field)} does not apply to --model {kind}") from None
-    if kind.startswith("voxformer") and section.m_out == "":
+    if section.m_out == "":  # a model that reads M_out, given no source
         raise ValueError(f"--model {kind} needs one source of M_out: --stage1-checkpoint or --proposals")
     # The trainer's settings: the paper's unless given.
     given = {

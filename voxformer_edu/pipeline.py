@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from voxformer_edu import data, geometry, kitti
-from voxformer_edu.checkpoint import check_kind, load_model
+from voxformer_edu.checkpoint import SEMANTIC, check_kind, load_model
 from voxformer_edu.distributed import default_device
 from voxformer_edu.geometry import Camera
 
@@ -97,7 +97,7 @@ class Pipeline:
     """
 
     def __init__(self, stage2: nn.Module, stage1: nn.Module | None = None):
-        check_kind(stage2, ("lmscnet", "voxformer-s", "voxformer-t"), "stage2")
+        check_kind(stage2, SEMANTIC, "stage2")
         if "m_out" in stage2.reads:
             if stage1 is None:
                 raise ValueError(f"Pipeline: {stage2.kind} reads M_out; pass stage1, the occupancy network")

@@ -162,6 +162,7 @@ class VoxFormerTraining(ModelTraining):
 
 SECTIONS = {"occupancy": OccupancyTraining, "lmscnet": LMSCNetTraining, "voxformer-s": VoxFormerTraining,
             "voxformer-t": VoxFormerTraining}  # the section of each model
+_KIND_FIELDS = {"voxformer-s": {"temporal": False}, "voxformer-t": {"temporal": True}}  # what a kind fixes in it
 
 
 def model_section(kind: str, **fields) -> ModelTraining:
@@ -172,15 +173,13 @@ def model_section(kind: str, **fields) -> ModelTraining:
     """
     if kind not in SECTIONS:
         raise ConfigError("model", f"TrainConfig.model must be one of {list(SECTIONS)}, got {kind!r}")
-    section = SECTIONS[kind]
-    if kind.startswith("voxformer"):
-        fields = {**fields, "temporal": kind == "voxformer-t"}
-    names = {f.name for f in dataclasses.fields(section)}
+    section, fixed = SECTIONS[kind], _KIND_FIELDS.get(kind, {})
+    names = {f.name for f in dataclasses.fields(section)} - set(fixed)
     extra = sorted(set(fields) - names)
     if extra:
         raise ConfigError(f"model.{extra[0]}", f"TrainConfig.model.{extra[0]} does not apply to model {kind!r} "
-                                               f"(its settings: {', '.join(sorted(names - {'temporal'}))})")
-    return section(**fields)
+                                               f"(its settings: {', '.join(sorted(names))})")
+    return section(**fields, **fixed)
 
 
 def recipe(kind: str, preset: str, **fields) -> ModelTraining:
