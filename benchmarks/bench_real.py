@@ -83,12 +83,13 @@ def depth_row(name: str, stereo: np.ndarray, true: np.ndarray) -> str:
     return f"| {name} | {e['abs_rel']:.3f} | {e['rmse']:.2f} | {e['delta1']:.3f} | {bins} |"
 
 
-def predictions(frame_calib: dict, images: list, stereo: np.ndarray, stage1, models: dict) -> dict:
-    """M_in, M_out and every model's train ids of one frame, from its stereo depth."""
-    out = {"M_in": pipeline.m_in(stereo, frame_calib), "M_out": pipeline.m_out(stage1, stereo, frame_calib)}
-    for name, model in models.items():
-        s1 = stage1 if name.startswith("VoxFormer") else None
-        out[name] = pipeline.predict_frame(model, images, frame_calib, stereo, stage1=s1)
+def predictions(frame_calib: dict, images: list, stereo: np.ndarray, pipelines: dict) -> dict:
+    """M_in, M_out and every model's train ids of one frame, from its stereo depth
+    (`pipelines`: {name: `pipeline.Pipeline` with the committed stage 1})."""
+    out = {}
+    for name, run in pipelines.items():
+        result = run(images, frame_calib, stereo)
+        out.update({"M_in": result.m_in, "M_out": result.m_out, name: result.labels})
     return out
 
 
@@ -179,7 +180,8 @@ def main() -> None:
           f"{resources.real_root()}; shared: {shared or 'none'}\n")
     sample = resources.sample_root()
     stage1 = pipeline.load_model(resources.checkpoint_path("stage1_tiny"))
-    models = {name: pipeline.load_model(resources.checkpoint_path(ckpt)) for name, ckpt in MODELS}
+    pipelines = {name: pipeline.Pipeline(pipeline.load_model(resources.checkpoint_path(ckpt)), stage1)
+                 for name, ckpt in MODELS}
 
     # 1. every real frame: shift check, stereo depth, predictions and their scores (grids dropped after each)
     shift_rows, depth_rows, shift_json, depth_json = [], [], [], {}
@@ -204,7 +206,7 @@ def main() -> None:
         depth_pixels[s].append((stereo[true > 0], true[true > 0]))
         e = depth.depth_errors(stereo, true)
         depth_json[frame_label(s, f)] = {k: round(v, 4) for k, v in e.items()}
-        preds = predictions(frame.calib, [frame.left], stereo, stage1, models)
+        preds = predictions(frame.calib, [frame.left], stereo, pipelines)
         real_scores.append(score_frame(preds, truth, observed, frame.in_view()))
 
     # 2. the generated frames, scored the same way
@@ -218,7 +220,7 @@ def main() -> None:
         target = kitti.completion_target(kitti.read_label(kitti.frame_path(sample, "00", kitti.VOXELS, f, ".label")),
                                          kitti.read_bin(kitti.frame_path(sample, "00", kitti.VOXELS, f, ".invalid")))
         left = kitti.read_image(kitti.frame_path(sample, "00", kitti.IMAGES_LEFT, f, ".png"), crop=False)
-        preds = predictions(calib, [left], stereo, stage1, models)
+        preds = predictions(calib, [left], stereo, pipelines)
         view = lidar.in_view(calib["P2"], calib["Tr"], kitti.IMAGE_CROP)
         gen_scores.append(score_frame(preds, lidar.observed_target(target, observed), observed, view))
 

@@ -118,14 +118,17 @@ def test_the_pipeline_of_lmscnet_reads_m_in_alone(frame):
     result = pipeline.Pipeline(lmscnet)([], calib, depth)
     assert result.m_out is None and result.proposals is None and result.attention is None
     assert np.array_equal(result.labels, pipeline.predict_frame(lmscnet, [], calib, depth))
-    with pytest.raises(ValueError, match="lmscnet reads M_in alone; it takes no stage1"):
-        pipeline.Pipeline(lmscnet, stage1)
-    with pytest.raises(ValueError, match="lmscnet reads M_in alone: no images, camera or attention"):
-        pipeline.Pipeline(lmscnet)([image], calib, depth)
+    # the same frame with its image and a stage 1: the labels do not change, M_out is there to look at
+    beside = pipeline.Pipeline(lmscnet, stage1)([image], calib, depth)
+    assert np.array_equal(beside.labels, result.labels) and np.array_equal(beside.m_out, pipeline.m_out(stage1, depth, calib))
+    with pytest.raises(ValueError, match="lmscnet reads no image: it has no attention samples"):
+        pipeline.Pipeline(lmscnet)([image], calib, depth, attention=True)
     with pytest.raises(ValueError, match="voxformer-s reads M_out; pass stage1"):
         pipeline.Pipeline(pipeline.load_model(VOXFORMER_S))
     with pytest.raises(ValueError, match="stage2: needs 'lmscnet' or 'voxformer-s' or 'voxformer-t', got stage 1"):
         pipeline.Pipeline(stage1)
+    with pytest.raises(ValueError, match="stage1: needs 'occupancy', got LMSCNet"):
+        pipeline.Pipeline(lmscnet, lmscnet)
 
 
 def test_camera_from_kitti_is_the_datasets_camera():

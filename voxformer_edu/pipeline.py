@@ -71,7 +71,7 @@ class FrameResult:
     """What the pipeline computed for one frame, every array on the CPU.
 
     m_in: bool (256, 256, 32), the voxelized depth (Eq. 1), indexed [x, y, z] in the LiDAR frame.
-    m_out: bool (128, 128, 16), stage 1's occupancy; None for a model that reads M_in alone (LMSCNet*).
+    m_out: bool (128, 128, 16), stage 1's occupancy; None without a stage 1 (LMSCNet* alone).
     proposals: float32 (Np, 3), the voxel centres of the query proposals (Eq. 2, `VoxFormer.propose`),
         metres in the LiDAR frame; None for LMSCNet*.
     labels: uint8 (256, 256, 32), the predicted train ids 0..19.
@@ -93,17 +93,16 @@ class Pipeline:
     Args:
         stage2: a semantic model in eval mode (`load_model` of a VoxFormer-S/T or LMSCNet*
             checkpoint); what it reads (`protocol`, `stage2.reads`) decides what is computed.
-        stage1: the occupancy network giving M_out, for a model that reads M_out (VoxFormer).
+        stage1: the occupancy network giving M_out: needed by a model that reads M_out
+            (VoxFormer); with LMSCNet* its M_out is computed for the result, not read.
     """
 
     def __init__(self, stage2: nn.Module, stage1: nn.Module | None = None):
         check_kind(stage2, SEMANTIC, "stage2")
-        if "m_out" in stage2.reads:
-            if stage1 is None:
-                raise ValueError(f"Pipeline: {stage2.kind} reads M_out; pass stage1, the occupancy network")
+        if stage1 is not None:
             check_kind(stage1, "occupancy", "stage1")
-        elif stage1 is not None:
-            raise ValueError(f"Pipeline: {stage2.kind} reads M_in alone; it takes no stage1")
+        elif "m_out" in stage2.reads:
+            raise ValueError(f"Pipeline: {stage2.kind} reads M_out; pass stage1, the occupancy network")
         self.stage2, self.stage1 = stage2, stage1
 
     @classmethod
@@ -124,7 +123,8 @@ class Pipeline:
 
         Args:
             images: sequence of T uint8 arrays (H, W, 3), the RGB images of `frame_offsets`
-                (current first), full KITTI size (cropped here); empty for LMSCNet*.
+                (current first), full KITTI size (cropped here); read by a model that reads
+                images (VoxFormer), not by LMSCNet*, which may be given none.
             calib: `kitti.read_calib`'s dict.
             depth: float array (H, W) giving camera 2's depth of the current frame in metres, 0 = none.
             camera: `geometry.Camera.from_kitti(calib, poses, frame, offsets)` for VoxFormer-T;
@@ -134,16 +134,19 @@ class Pipeline:
         Returns:
             `FrameResult`.
         """
+        reads = self.stage2.reads
+        if attention and "images" not in reads:
+            raise ValueError(f"Pipeline: {self.stage2.kind} reads no image: it has no attention samples")
         grid = m_in(depth, calib)  # (256, 256, 32)
         batch = {"m_in": torch.from_numpy(grid)[None]}  # (1, 256, 256, 32)
-        occupancy = proposals = samples = None
-        if "m_out" in self.stage2.reads:
-            occupancy = data.m_out_of(self.stage1, grid)  # (128, 128, 16)
-            batch.update(self._image_batch(images, calib, depth, camera), m_out=torch.from_numpy(occupancy)[None])
+        occupancy = None if self.stage1 is None else data.m_out_of(self.stage1, grid)  # (128, 128, 16)
+        proposals = samples = None
+        if "images" in reads:
+            batch.update(self._image_batch(images, calib, depth, camera))
+        if "m_out" in reads:
+            batch["m_out"] = torch.from_numpy(occupancy)[None]  # (1, 128, 128, 16)
             chosen = self.stage2.propose(batch["m_out"])  # Eq. 2, as the forward pass chooses them
             proposals = self.stage2.voxel_centres[chosen.index[0][chosen.mask[0]]].cpu().numpy()  # (Np, 3)
-        elif len(images) or camera is not None or attention:
-            raise ValueError(f"Pipeline: {self.stage2.kind} reads M_in alone: no images, camera or attention")
         if attention:
             labels, samples = self.stage2.predict_with_attention(batch["images"], Camera.from_batch(batch),
                                                                  batch["m_out"])
@@ -192,15 +195,15 @@ def predict_frame(stage2: nn.Module, images, calib: dict, depth: np.ndarray, sta
     Returns:
         uint8 array (256, 256, 32) of train ids 0..19, indexed [x, y, z] in the LiDAR frame.
     """
-    reads_m_out = "m_out" in getattr(stage2, "reads", ())
-    if reads_m_out and stage1 is None:
+    needs_stage1 = "m_out" in getattr(stage2, "reads", ())
+    if needs_stage1 and stage1 is None:
         raise ValueError("predict_frame: VoxFormer needs stage1, the occupancy network that gives M_out")
-    pipeline = Pipeline(stage2, stage1 if reads_m_out else None)
+    pipeline = Pipeline(stage2, stage1 if needs_stage1 else None)
     camera = None
-    if reads_m_out and lidar_to_frame is not None:
+    if lidar_to_frame is not None and "images" in stage2.reads:
         T = len(pipeline.frame_offsets)
         poses = np.asarray(lidar_to_frame, np.float64)
         if poses.shape != (T, 4, 4):
             raise ValueError(f"predict_frame: lidar_to_frame must be (T={T}, 4, 4), got {poses.shape}")
         camera = Camera.from_calib(calib, kitti.IMAGE_CROP, poses)
-    return pipeline(images if reads_m_out else [], calib, depth, camera).labels
+    return pipeline(images, calib, depth, camera).labels
