@@ -11,8 +11,9 @@ Rows: the raw-depth baseline (M_in, the voxelized stereo depth, as a prediction 
 semantics; on the benchmark grid and pooled to 1:2), stage 1's M_out (completion only: on its
 1:2 grid, upsampled to the benchmark grid, and first pooled to the tiny VoxFormer-S's 0.8 m
 query grid), LMSCNet* (the stage-1 network with a 20-class head on M_in), VoxFormer-S tiny
-(0.8 m queries) and VoxFormer-S small (the paper's 0.4 m queries); every score on
-the benchmark grid 256 x 256 x 32 except the two at 1:2.
+(0.8 m queries), VoxFormer-S small (the paper's 0.4 m queries), VoxFormer-T small and
+VoxFormer-S lite0 (ImageNet-pretrained EfficientNet-Lite0 features); every score on the
+benchmark grid 256 x 256 x 32 except the two at 1:2.
 """
 
 from __future__ import annotations
@@ -36,8 +37,21 @@ CHECKPOINTS = {
     "voxformer_s_small": "checkpoints/voxformer_s_small/model.pt",
     "voxformer_s_small_seed1": "checkpoints/voxformer_s_small_seed1/model.pt",
     "voxformer_t_small": "checkpoints/voxformer_t_small/model.pt",
+    "voxformer_s_lite0": "checkpoints/voxformer_s_lite0/model.pt",
 }
-VOXFORMERS = ("voxformer_s", "voxformer_s_small", "voxformer_s_small_seed1", "voxformer_t_small")
+VOXFORMERS = ("voxformer_s", "voxformer_s_small", "voxformer_s_small_seed1", "voxformer_t_small", "voxformer_s_lite0")
+NAMES = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at 1:2 (no semantics)",
+         "m_out": "stage 1 M_out (1:2, no semantics)",
+         "m_out_full": "stage 1 M_out upsampled to 1:1 (no semantics)",
+         "m_out_query_grid": "M_out pooled to the tiny VoxFormer-S's 0.8 m queries, on 1:1",
+         "lmscnet": "LMSCNet* (Θ_occ + 20-class head on M_in)", "voxformer_s": "VoxFormer-S tiny (0.8 m queries)",
+         "voxformer_s_small": "VoxFormer-S small (0.4 m queries), seed 0",
+         "voxformer_s_small_seed1": "VoxFormer-S small, seed 1",
+         "voxformer_t_small": "VoxFormer-T small (0.4 m queries, 5 images), seed 0",
+         "voxformer_s_lite0": "VoxFormer-S lite0 (ImageNet Lite0 trunk, 3 cross-attention layers), seed 0"}
+SHORT = {"lmscnet": "LMSCNet*", "voxformer_s": "VoxFormer-S tiny", "voxformer_s_small": "VoxFormer-S small (seed 0)",
+         "voxformer_s_small_seed1": "VoxFormer-S small (seed 1)", "voxformer_t_small": "VoxFormer-T small",
+         "voxformer_s_lite0": "VoxFormer-S lite0 (seed 0)"}  # the per-class table's columns
 VALIDATION = {"seed": 2, "sequences": ["08", "09"], "frames": 50, "temporal": True}  # `voxformer-edu synth` arguments
 
 
@@ -74,18 +88,10 @@ def m_out_on_benchmark_grid(stage1, frames, query_grid) -> tuple[dict, dict]:
 
 def tables(results: dict) -> str:
     """Markdown: IoU / mIoU per range, then per-class IoU at 51.2 m, beside the paper's."""
-    names = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at 1:2 (no semantics)",
-             "m_out": "stage 1 M_out (1:2, no semantics)",
-             "m_out_full": "stage 1 M_out upsampled to 1:1 (no semantics)",
-             "m_out_query_grid": "M_out pooled to the tiny VoxFormer-S's 0.8 m queries, on 1:1",
-             "lmscnet": "LMSCNet* (Θ_occ + 20-class head on M_in)", "voxformer_s": "VoxFormer-S tiny (0.8 m queries)",
-             "voxformer_s_small": "VoxFormer-S small (0.4 m queries), seed 0",
-             "voxformer_s_small_seed1": "VoxFormer-S small, seed 1",
-             "voxformer_t_small": "VoxFormer-T small (0.4 m queries, 5 images), seed 0"}
     ranges = ("12.8", "25.6", "51.2")
     lines = ["| model | " + " | ".join(f"IoU {r} m" for r in ranges) + " | " + " | ".join(f"mIoU {r} m" for r in ranges) + " |",
              "|---" * 7 + "|"]
-    for key, name in names.items():
+    for key, name in NAMES.items():
         row = results[key]["ranges"]
         miou = ["–"] * 3 if key.startswith("m_") else [f"{100 * row[r]['miou']:.2f}" for r in ranges]
         lines.append(f"| {name} | " + " | ".join(f"{100 * row[r]['iou']:.2f}" for r in ranges) + " | " + " | ".join(miou) + " |")
@@ -93,8 +99,8 @@ def tables(results: dict) -> str:
         paper = metrics.PAPER_TABLE1[method]
         lines.append(f"| paper: {method} (SemanticKITTI val) | " + " | ".join(f"{paper[float(r)]['iou']:.2f}" for r in ranges)
                      + " | " + " | ".join(f"{paper[float(r)]['miou']:.2f}" for r in ranges) + " |")
-    lines += ["", "| class (51.2 m) | LMSCNet* | VoxFormer-S tiny | VoxFormer-S small (seed 0) | VoxFormer-S small "
-              "(seed 1) | VoxFormer-T small | paper LMSCNet* | paper VoxFormer-S | paper VoxFormer-T |", "|---" * 9 + "|"]
+    columns = [SHORT[k] for k in ("lmscnet", *VOXFORMERS)] + ["paper LMSCNet*", "paper VoxFormer-S", "paper VoxFormer-T"]
+    lines += ["", "| class (51.2 m) | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
     for c in range(1, len(CLASS_NAMES)):
         ours = [100 * results[k]["ranges"]["51.2"]["iou_per_class"][c] for k in ("lmscnet", *VOXFORMERS)]
         paper = [metrics.PAPER_TABLE1[m][51.2]["iou_per_class"][c - 1] for m in ("LMSCNet*", "VoxFormer-S", "VoxFormer-T")]

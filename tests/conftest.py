@@ -67,3 +67,18 @@ def sample_copy(tmp_path):
 def stage1_sequence():
     """`write_stage1_sequence`, for a test that writes its own root."""
     return write_stage1_sequence
+
+
+@pytest.fixture(scope="session")
+def graph_nodes():
+    """The names of every autograd node behind a tensor: which implementation computed it."""
+    def names(tensor) -> set[str]:
+        seen, todo = set(), [tensor.grad_fn]
+        while todo:
+            node = todo.pop()
+            if node is not None and node not in seen:
+                seen.add(node)
+                todo.extend(next_node for next_node, _ in node.next_functions)
+        return {node.name() for node in seen}
+
+    return names

@@ -356,25 +356,14 @@ def test_without_queries_and_without_gradients(core):
 # The dispatch and bad inputs
 
 
-def _graph_nodes(tensor) -> set[str]:
-    """The names of every autograd node behind `tensor`."""
-    seen, todo = set(), [tensor.grad_fn]
-    while todo:
-        node = todo.pop()
-        if node is not None and node not in seen:
-            seen.add(node)
-            todo.extend(next_node for next_node, _ in node.next_functions)
-    return {node.name() for node in seen}
-
-
 @pytest.mark.parametrize("dims", [2, 3])
-def test_the_chosen_core_runs(core, dims):
+def test_the_chosen_core_runs(core, dims, graph_nodes):
     shapes = [(3, 4)] if dims == 2 else [(3, 4, 2)]
     value, spatial_shapes, locations, weights = random_inputs(shapes)
     out = OPS[dims](value.requires_grad_(), spatial_shapes, locations, weights, core=core)
     expected = {"reference": f"GridSampler{dims}DBackward0", "fast": "_DeformableAttentionCoreBackward",
                 "compiled": "_CompiledCoreBackward"}
-    assert {name for name in expected.values() if name in _graph_nodes(out)} == {expected[core]}
+    assert {name for name in expected.values() if name in graph_nodes(out)} == {expected[core]}
 
 
 def test_the_default_core_is_fast():

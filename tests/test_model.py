@@ -126,18 +126,7 @@ def test_inconsistent_config_is_refused(overrides, message):
         VoxFormer(VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, **overrides}))
 
 
-def _graph_nodes(tensor) -> set[str]:
-    """The names of every autograd node behind `tensor`."""
-    seen, todo = set(), [tensor.grad_fn]
-    while todo:
-        node = todo.pop()
-        if node is not None and node not in seen:
-            seen.add(node)
-            todo.extend(next_node for next_node, _ in node.next_functions)
-    return {node.name() for node in seen}
-
-
-def test_the_configured_attention_core_runs_in_every_layer():
+def test_the_configured_attention_core_runs_in_every_layer(graph_nodes):
     # The same weights with the readable and the fast core: the layers hold the config's core,
     # its autograd node is in the graph, and the logits agree up to float32 rounding.
     images, P2, Tr, l2f = inputs(VoxFormerConfig.tiny(), B=1)
@@ -149,7 +138,7 @@ def test_the_configured_attention_core_runs_in_every_layer():
         model = VoxFormer(VoxFormerConfig(**{**VoxFormerConfig.tiny().__dict__, "attention_core": core})).eval()
         assert {layer.attn.core for layer in [*model.cross_layers, *model.self_layers]} == {core}
         logits[core] = model(images, cam(P2, Tr, l2f), m_out)
-        nodes = _graph_nodes(logits[core])
+        nodes = graph_nodes(logits[core])
         assert {name for name in node.values() if name in nodes} == {node[core]}
         assert core != "reference" or "GridSampler2DBackward0" in nodes  # the cross-attention's bilinear sampling
     torch.testing.assert_close(logits["fast"], logits["reference"], rtol=1e-4, atol=1e-4)
