@@ -103,6 +103,7 @@ def browser_page(executable: str, profile: Path):
     with sync_playwright() as p:
         context = p.chromium.launch_persistent_context(str(profile), executable_path=executable, headless=True,
                                                        args=CHROMIUM_ARGS, viewport={"width": 1400, "height": 1000})
+        context.set_default_timeout(120_000)  # a click waits for the page; on a loaded machine, long
         try:
             yield context.pages[0] if context.pages else context.new_page()
         finally:
@@ -125,19 +126,37 @@ def wait_ran(page, timeout_s: float, cell=None, before: str | None = None) -> No
 
 
 def open_notebook(page, url: str, timeout_s: float) -> None:
-    """Open a notebook and wait until its kernel is up and every code cell shows its prompt."""
+    """Open a notebook and wait until every code cell shows its prompt and its kernel is
+    started and idle. The status bar says so ("Python 3 (ipykernel) | Idle"); the toolbar's
+    execution indicator does not: it reads idle while the status bar still says "No Kernel |
+    Initializing", and Run All in that state clears the cells' prompts and runs nothing."""
     page.goto(url)
-    page.locator(".jp-Notebook-ExecutionIndicator[data-status='idle']").wait_for(timeout=timeout_s * 1000)
     page.wait_for_function(
         "() => { const p = [...document.querySelectorAll('.jp-CodeCell .jp-InputPrompt')];"
         " return p.length > 0 && p.every(e => e.textContent.includes('[')); }", timeout=timeout_s * 1000)
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('.jp-StatusBar-Widget')].some("
+        "e => /\\| Idle/.test(e.textContent) && !/No Kernel/.test(e.textContent))", timeout=timeout_s * 1000)
     page.locator(".jp-Cell").first.click()  # the notebook has the focus: its commands apply
 
 
-def run_all_cells(page, timeout_s: float) -> None:
-    """Run > Run All Cells, then wait until every cell ran."""
-    page.locator(".lm-MenuBar-itemLabel", has_text="Run").first.click()
-    page.locator('li[data-command="runmenu:run-all"]').click()
+def run_all_cells(page, timeout_s: float, start_s: float = 30.0) -> None:
+    """Run > Run All Cells, then wait until every cell ran. A cell must start (its prompt [*]
+    or a number) within `start_s`; otherwise the click is tried again, twice at most."""
+    prompts = page.locator(".jp-CodeCell .jp-InputPrompt")
+
+    def started() -> bool:
+        return any(re.search(r"\[(\*|\d+)\]", t) for t in prompts.all_text_contents())
+
+    for _ in range(3):
+        page.locator(".lm-MenuBar-itemLabel", has_text="Run").first.click()
+        page.locator('li[data-command="runmenu:run-all"]').click()
+        deadline = time.monotonic() + start_s
+        while not started() and time.monotonic() < deadline:
+            time.sleep(1)
+        if started():
+            break
+        page.keyboard.press("Escape")  # a dialog the kernel's state may have opened
     wait_ran(page, timeout_s)
 
 
@@ -147,14 +166,33 @@ def output_text(page) -> str:
 
 def type_solution(page, marker: str, solution: str, timeout_s: float) -> str:
     """Replace the stub line of the cell whose code contains `marker` by `solution`, as a
-    student types it, run the cell (Shift+Enter) and return the cell's output text."""
-    cell = page.locator(".jp-CodeCell", has=page.locator(".cm-content", has_text=marker)).first
+    student types it, run the cell (Shift+Enter) and return the cell's output text. The
+    notebook may still move its focus after Run All (to the last cell, command mode): typing
+    is tried again until the editor holds exactly the new text, three times at most."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    sources = page.locator(".jp-CodeCell .cm-content").all_inner_texts()
+    index = next(i for i, text in enumerate(sources) if marker in text)
+    cell = page.locator(".jp-CodeCell").nth(index)  # by position: its text is about to change
     editor = cell.locator(".cm-content")
     before = cell.locator(".jp-InputPrompt").text_content()
-    editor.click()
-    source = editor.inner_text()  # visible: the cell was clicked
-    page.keyboard.press("Control+a")  # the editor's text, in edit mode
-    page.keyboard.insert_text(source.replace("# YOUR CODE HERE", solution))  # no auto-closed brackets
+    stub = editor.inner_text()
+    typed = stub.replace("# YOUR CODE HERE", solution)
+    for _ in range(3):
+        editor.click()
+        try:
+            cell.locator(".cm-editor.cm-focused").wait_for(timeout=10_000)  # edit mode
+            page.keyboard.press("Control+a")  # the editor's text
+            page.keyboard.insert_text(typed)  # no auto-closed brackets
+            page.wait_for_function("([e, s]) => e.innerText.trim() === s.trim()",
+                                   arg=[editor.element_handle(), typed], timeout=10_000)
+            break
+        except PlaywrightTimeout:
+            page.keyboard.press("Escape")
+            if editor.inner_text().strip() != stub.strip():  # typed into the cell, but not all of it
+                raise
+    else:
+        raise AssertionError(f"three tries could not type into the cell of {marker!r}: it did not keep the focus")
     page.keyboard.press("Shift+Enter")
     wait_ran(page, timeout_s, cell, before)
     return "\n".join(cell.locator(".jp-OutputArea-output").all_text_contents())
@@ -218,15 +256,19 @@ def test_student_runs_notebook_03_in_a_browser(browser, tmp_path):
     student = student_notebooks(tmp_path / "student")
     profile = Path(tempfile.mkdtemp(dir=tmp_path))  # a fresh Chromium profile
     with jupyterlab(student, tmp_path) as (url, token), browser_page(browser, profile) as page:
-        open_notebook(page, f"{url}/lab/tree/{NOTEBOOK}?token={token}", 120)
-        run_all_cells(page, 300)
-        text = output_text(page)
-        for name in ("3.1", "3.2", "3.3"):
-            assert f"✗ Exercise {name}" in text, f"no ✗ line for {name}:\n{text[-3000:]}"
-        assert "✓" not in text and "Traceback" not in text, text[-3000:]
+        try:
+            open_notebook(page, f"{url}/lab/tree/{NOTEBOOK}?token={token}", 120)
+            run_all_cells(page, 300)
+            text = output_text(page)
+            for name in ("3.1", "3.2", "3.3"):
+                assert f"✗ Exercise {name}" in text, f"no ✗ line for {name}:\n{text[-3000:]}"
+            assert "✓" not in text and "Traceback" not in text, text[-3000:]
 
-        solved = type_solution(page, "mask_tokens_frame5 = None", "mask_tokens_frame5 = Nq - int(occ.count[1])", 120)
-        assert "✓ Exercise 3.3: right." in solved, solved
+            solved = type_solution(page, "mask_tokens_frame5 = None", "mask_tokens_frame5 = Nq - int(occ.count[1])", 120)
+            assert "✓ Exercise 3.3: right." in solved, solved
 
-        colours = viewer_screenshot(page, shots, NOTEBOOK[:2], 180)
-        assert colours >= 200, f"the viewer's canvas holds {colours} colours: blank or still loading ({shots})"
+            colours = viewer_screenshot(page, shots, NOTEBOOK[:2], 180)
+            assert colours >= 200, f"the viewer's canvas holds {colours} colours: blank or still loading ({shots})"
+        except Exception:
+            page.screenshot(path=str(shots / f"{NOTEBOOK[:2]}_failed_page.png"))  # what the page showed
+            raise
