@@ -465,6 +465,7 @@ def voxels_3d(labels, ax=None, max_voxels: int = 20000, hide_ignored: bool = Fal
     ax.set_ylim(origin[1], origin[1] + span[1])
     ax.set_zlim(origin[2], origin[2] + span[2])
     ax.set_box_aspect(tuple(span))
+    ax.set_zticks([origin[2], origin[2] + span[2]])  # the volume's floor and top: the short axis has room for two
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
