@@ -284,7 +284,7 @@ _QUESTIONS: dict[str, _Question] = {
          "them (sidewalk, building).",
          "A pole is thinner than one 0.4 m query, so its feature is mostly the empty space or sidewalk around it, and "
          "these classes are a tiny share of the training voxels.",
-         "What should help, and its cost: a pretrained, wider image backbone (several times the compute per step); "
+         "What should help, and its cost: an image backbone with finer cells and more width (several times the compute per step); "
          "an output at the benchmark's 0.2 m grid or more training frames with small objects (memory, training "
          "time).")),
     "8.2": _Question(
