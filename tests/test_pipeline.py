@@ -81,7 +81,7 @@ def test_predict_frame_lmscnet_reads_depth_alone(frame):
 def test_predict_frame_errors_name_the_argument(frame):
     image, depth, calib = frame
     stage1, stage2 = pipeline.load_model(STAGE1), pipeline.load_model(VOXFORMER_S)
-    with pytest.raises(ValueError, match="VoxFormer needs stage1"):
+    with pytest.raises(ValueError, match="reads M_out; pass stage1"):
         pipeline.predict_frame(stage2, [image], calib, depth)
     with pytest.raises(ValueError, match="reads T=1 images"):
         pipeline.predict_frame(stage2, [image, image], calib, depth, stage1=stage1)

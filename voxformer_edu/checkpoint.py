@@ -62,7 +62,6 @@ class Model:
     """One row of the table of models."""
 
     kind: str  # the name a checkpoint stores
-    stage: int  # the pipeline stage it fills: 1 reads M_in alone, 2 reads images and M_out
     semantic: bool  # predicts the 20 classes (scored like the benchmark) rather than occupancy
     network: type  # the nn.Module class (a `protocol.PipelineModel`)
     config: type  # its config dataclass
@@ -71,10 +70,10 @@ class Model:
 
 
 MODELS = {m.kind: m for m in (
-    Model("occupancy", 1, False, OccupancyNet, OccupancyConfig, None, "stage 1, Θ_occ: M_in -> M_out (occupancy)"),
-    Model("lmscnet", 1, True, LMSCNet, LMSCNetConfig, None, "LMSCNet*: Θ_occ with a 20-class head, M_in -> classes"),
-    Model("voxformer-s", 2, True, VoxFormer, VoxFormerConfig, OFFSETS_S, "VoxFormer-S: current image + M_out -> classes"),
-    Model("voxformer-t", 2, True, VoxFormer, VoxFormerConfig, OFFSETS_T,
+    Model("occupancy", False, OccupancyNet, OccupancyConfig, None, "stage 1, Θ_occ: M_in -> M_out (occupancy)"),
+    Model("lmscnet", True, LMSCNet, LMSCNetConfig, None, "LMSCNet*: Θ_occ with a 20-class head, M_in -> classes"),
+    Model("voxformer-s", True, VoxFormer, VoxFormerConfig, OFFSETS_S, "VoxFormer-S: current image + M_out -> classes"),
+    Model("voxformer-t", True, VoxFormer, VoxFormerConfig, OFFSETS_T,
           "VoxFormer-T: current + 4 earlier images + M_out -> classes"),
 )}
 SEMANTIC = tuple(kind for kind, m in MODELS.items() if m.semantic)  # the kinds scored like the benchmark

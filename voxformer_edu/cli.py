@@ -16,7 +16,7 @@ from voxformer_edu.train import CLASS_WEIGHTS, ConfigError, TrainConfig
 __all__ = ["build_parser", "main"]
 
 # TrainConfig fields whose option is not --field-with-dashes (a field of the model section is "model.<field>")
-_OPTIONS = {"model.m_out": "--stage1-checkpoint / --proposals", "model": "--model"}
+_OPTIONS = {"model.m_out": "--stage1-checkpoint / --proposals"}
 
 
 def _option(field: str) -> str:

@@ -28,7 +28,7 @@ def predict_proposals(checkpoint, dataset, sequences, out, depth_dir: str = kitt
                       progress: bool = True) -> list[Path]:
     """Write stage 1's M_out of every frame: OUT/sequences/XX/proposals/NNNNNN.bin.
 
-    The files (`kitti.write_proposals`) are what `TrainConfig.proposals_dir` and
+    The files (`kitti.write_proposals`) are what `VoxFormerTraining.m_out` (a folder) and
     `predict_labels(proposals_dir=...)` read, so stage 1 runs once per frame.
 
     Args:

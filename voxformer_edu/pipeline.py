@@ -21,7 +21,6 @@ from torch import nn
 
 from voxformer_edu import data, geometry, kitti
 from voxformer_edu.checkpoint import SEMANTIC, check_kind, load_model
-from voxformer_edu.distributed import default_device
 from voxformer_edu.geometry import Camera
 
 __all__ = ["load_model", "m_in", "m_out", "predict_frame", "FrameResult", "Pipeline"]
@@ -77,7 +76,7 @@ class FrameResult:
     labels: uint8 (256, 256, 32), the predicted train ids 0..19.
     attention: with `Pipeline(..., attention=True)`, where the first cross-attention layer
         sampled the images (`VoxFormer.predict_with_attention`'s dict for the one sample:
-        "centres" (Np, 3), "pixels", "weights", "hit"); else None.
+        "centres" (Np, 3), "mask", "pixels", "weights", "hit"); else None.
     """
 
     m_in: np.ndarray
@@ -105,12 +104,6 @@ class Pipeline:
             raise ValueError(f"Pipeline: {stage2.kind} reads M_out; pass stage1, the occupancy network")
         self.stage2, self.stage1 = stage2, stage1
 
-    @classmethod
-    def from_checkpoints(cls, stage2, stage1=None, device: str | None = None) -> "Pipeline":
-        """The models of checkpoint files (`load_model`), on `device` (None: CUDA when available)."""
-        device = default_device(device)
-        return cls(load_model(stage2, device), None if stage1 is None else load_model(stage1, device, kind="occupancy"))
-
     @property
     def frame_offsets(self) -> tuple[int, ...]:
         """The frames whose images the model reads, relative to the current one (current first);
@@ -128,7 +121,8 @@ class Pipeline:
             calib: `kitti.read_calib`'s dict.
             depth: float array (H, W) giving camera 2's depth of the current frame in metres, 0 = none.
             camera: `geometry.Camera.from_kitti(calib, poses, frame, offsets)` for VoxFormer-T;
-                None: `Camera.from_kitti(calib)` with identities for every frame (VoxFormer-S).
+                None: `Camera.from_calib(calib, kitti.IMAGE_CROP, poses)` with an identity pose for
+                each of the model's frames (VoxFormer-S: the current frame alone).
             attention: also return where the first cross-attention layer sampled the images.
 
         Returns:
@@ -159,18 +153,18 @@ class Pipeline:
         """The batch keys of the images and the camera (B = 1), checked against the model's frames."""
         T = len(self.frame_offsets)
         if len(images) != T:
-            raise ValueError(f"predict_frame: the model reads T={T} images (offsets {self.frame_offsets}), "
+            raise ValueError(f"Pipeline: the model reads T={T} images (offsets {self.frame_offsets}), "
                              f"got {len(images)}")
         crops = np.stack([_crop(image, f"images[{t}]") for t, image in enumerate(images)])  # (T, 370, 1220, 3)
         if crops.dtype != np.uint8 or crops.shape[-1] != 3:
-            raise ValueError(f"predict_frame: images must be uint8 RGB (H, W, 3), got {crops.dtype} {crops.shape[1:]}")
+            raise ValueError(f"Pipeline: images must be uint8 RGB (H, W, 3), got {crops.dtype} {crops.shape[1:]}")
         if np.shape(depth)[:2] not in (np.shape(images[0])[:2], kitti.IMAGE_CROP):  # a larger map is no crop of it
-            raise ValueError(f"predict_frame: depth is {np.shape(depth)[:2]}, the current image "
+            raise ValueError(f"Pipeline: depth is {np.shape(depth)[:2]}, the current image "
                              f"{np.shape(images[0])[:2]}: a depth map is at its image's resolution (or the "
                              f"{kitti.IMAGE_CROP} crop)")
         camera = camera or Camera.from_calib(calib, kitti.IMAGE_CROP, np.tile(np.eye(4), (T, 1, 1)))
         if camera.P2.shape[0] != 1 or camera.n_frames != T or camera.image_hw != kitti.IMAGE_CROP:
-            raise ValueError(f"predict_frame: the camera must hold one sample of T={T} frames of the "
+            raise ValueError(f"Pipeline: the camera must hold one sample of T={T} frames of the "
                              f"{kitti.IMAGE_CROP} crop, got {camera.P2.shape[0]} of {camera.n_frames} of {camera.image_hw}")
         return {"images": torch.from_numpy(crops)[None], "P2": camera.P2, "Tr": camera.Tr,
                 "lidar_to_frame": camera.lidar_to_frame}
@@ -195,10 +189,7 @@ def predict_frame(stage2: nn.Module, images, calib: dict, depth: np.ndarray, sta
     Returns:
         uint8 array (256, 256, 32) of train ids 0..19, indexed [x, y, z] in the LiDAR frame.
     """
-    needs_stage1 = "m_out" in getattr(stage2, "reads", ())
-    if needs_stage1 and stage1 is None:
-        raise ValueError("predict_frame: VoxFormer needs stage1, the occupancy network that gives M_out")
-    pipeline = Pipeline(stage2, stage1 if needs_stage1 else None)
+    pipeline = Pipeline(stage2, stage1 if "m_out" in getattr(stage2, "reads", ()) else None)
     camera = None
     if lidar_to_frame is not None and "images" in stage2.reads:
         T = len(pipeline.frame_offsets)

@@ -22,8 +22,8 @@ on the model's output grid: `target_1_2` (128 x 128 x 16) for `tiny`, the full
 a stage-1 model.pt run once per frame on M_in when training starts (kept in memory as
 packed bits), or the folder of packed-bit files that `export.predict_proposals`
 (`voxformer-edu predict` with a stage-1 checkpoint) writes once. Validation is always on
-the benchmark grid 256 x 256 x 32 (`VoxFormer.predict`), with the benchmark's scores per
-range (`evaluation`).
+the benchmark grid 256 x 256 x 32 (every model's `predict_batch`, `evaluation.evaluate`),
+with the benchmark's scores per range.
 
 Each model has its own section of the config (`OccupancyTraining`, `LMSCNetTraining`,
 `VoxFormerTraining`, made by `model_section`) with only the settings that apply to it.
@@ -202,8 +202,9 @@ class TrainConfig:
     release hard-codes (`losses.SEMANTIC_KITTI_FREQUENCIES`): on that dataset they are the
     training targets' own frequencies, and counting them again would read every label file
     first. "dataset" counts the training targets at the output grid
-    (`losses.frequencies_from_targets`), what the tiny and CPU presets use: they train on
-    the synthetic scenes of `synth` and the bundled sample, whose class mix is not KITTI's.
+    (`losses.frequencies_from_targets`), what the tiny preset's recipe uses and what the
+    committed CPU models were trained with (`--class-weights dataset`): they train on the
+    synthetic scenes of `synth` and the bundled sample, whose class mix is not KITTI's.
     """
 
     model: ModelTraining = field(default_factory=OccupancyTraining)  # what to train (`model_section`)
