@@ -29,6 +29,12 @@ M_in pooled to 0.4 m as the proposals); random proposals (as many voxels as M_ou
 drawn uniformly) and dense queries (all 262,144 voxels); without cross-attention; without
 self-attention; VoxFormer-T small (needs full sequences: the earlier frames' images);
 LMSCNet* at paper size; and raw-depth M_in itself (no training, no semantics).
+
+The levers (`LEVERS`, run only when named, best with `--preset lite0` beside the reference
+`voxformer_s` at the same preset): stage 2 closer to the paper's, one change at a time, to
+measure on short runs what a longer training should spend its steps on: the paper's 8
+sampling points per head instead of 4; twice the width, d = 64 for the queries, the image
+features (the backbone's FPN output) and the voxels, the feed-forward layers 2 d wide.
 """
 
 from __future__ import annotations
@@ -65,6 +71,7 @@ class Variant:
     preset: str = "small"
     options: dict = field(default_factory=dict)  # fields of the model config to replace (the section's options)
     proposals: str = "m_out"  # VoxFormer's M_out source: "m_out" (stage 1) or "m_in" (raw depth, no correction)
+    width: int | None = None  # d of queries, image features and voxels (FFN 2 d); None: the preset's
 
 
 VARIANTS = {
@@ -83,6 +90,11 @@ VARIANTS = {
                        model="lmscnet", preset="paper"),
     "m_in": Variant("raw depth M_in on the benchmark grid (not trained, no semantics)", model=None),
 }
+LEVERS = {
+    "eight_points": Variant("8 sampling points per head and frame, the paper's, instead of 4", options={"points": 8}),
+    "wide": Variant("d = 64: twice the width of the queries, the image features and the voxels", width=64),
+}
+ALL = {**VARIANTS, **LEVERS}
 
 # The paper's rows (SemanticKITTI val, 51.2 m, %; memory in GB of GPU memory in training).
 PAPER = {
@@ -159,6 +171,8 @@ def section(v: Variant, preset_name: str, core: str | None, m_out: str | None = 
     and M_out from `m_out` where it reads M_out."""
     config = checkpoint.model_config(v.model, preset_name)
     options = {**v.options, **({"attention_core": core} if core is not None and hasattr(config, "attention_core") else {})}
+    if v.width is not None:  # one width for the features the queries read and the queries themselves
+        options.update(d=v.width, ffn_dim=2 * v.width, backbone=dataclasses.replace(config.backbone, out_channels=v.width))
     source = {"m_out": m_out} if m_out is not None and "m_out" in _settings(v) else {}
     return train.recipe(v.model, preset_name, options=options, class_weights="dataset", **source)
 
@@ -177,7 +191,7 @@ def train_config(name: str, seed: int, args, run: Path) -> train.TrainConfig:
     """The variant's training: the small VoxFormer-S recipe (AdamW, lr 1e-3 after a linear
     warm-up of a twelfth of the steps, then cosine; batch 1; Eq. 6's weights from the
     training targets) at `args.steps`."""
-    v = VARIANTS[name]
+    v = ALL[name]
     m_out = str(Path(args.runs) / "raw_depth_proposals") if v.proposals == "m_in" else str(args.stage1_checkpoint)
     return train.TrainConfig(
         model=section(v, preset(v, args), args.attention_core, m_out), dataset=str(args.dataset),
@@ -204,7 +218,7 @@ def step_cost(name: str, preset_name: str, repeats: int, core: str | None = None
     the attention core `core` (None: the preset's)."""
     import bench_step  # the benchmark of one step, beside this script
 
-    v = VARIANTS[name]
+    v = ALL[name]
     config = section(v, preset_name, core).model_config()
     return bench_step.step_cost(v.model, config, repeats, m_in_proposals=v.proposals == "m_in")
 
@@ -226,7 +240,7 @@ def timed_step(name: str, preset_name: str, args) -> dict:
 
 def run_one(name: str, seed: int, args) -> Path:
     """Train, score and time one (variant, seed); returns its result.json."""
-    v = VARIANTS[name]
+    v = ALL[name]
     run = Path(args.runs) / name / f"seed_{seed}"
     result = run / "result.json"
     if result.exists():
@@ -256,9 +270,9 @@ def retime(name: str, args) -> None:
     run of it (the timed step is seeded, so it is the same for every seed), as "retimed_by" the command."""
     paths = sorted((Path(args.runs) / name).glob("seed_*/result.json"))
     entries = [json.loads(p.read_text()) for p in paths]
-    if not entries or VARIANTS[name].model is None:
+    if not entries or ALL[name].model is None:
         return
-    now = attention_core_of(VARIANTS[name], entries[0]["preset"], args.attention_core)
+    now = attention_core_of(ALL[name], entries[0]["preset"], args.attention_core)
     cores = {recorded_core(entry) for entry in entries}
     if now is not None and cores != {now}:
         raise SystemExit(f"{name}: its runs used the {sorted(map(str, cores))} attention core(s), the retiming "
@@ -291,12 +305,12 @@ def commit() -> str | None:
 def collect(args) -> dict:
     """Every result.json under RUNS in the schema of results/ablations.json."""
     variants = {}
-    for name, v in VARIANTS.items():
+    for name, v in ALL.items():
         runs = sorted((json.loads(p.read_text()) for p in (Path(args.runs) / name).glob("seed_*/result.json")),
                       key=lambda r: r["seed"])
         if runs:
             variants[name] = {"description": v.description, "model": v.model, "model_options": v.options,
-                              "proposals": v.proposals, "runs": runs}
+                              "proposals": v.proposals, "runs": runs, **({"width": v.width} if v.width else {})}
     made_by = sorted({(run.get("command"), run.get("commit")) for v in variants.values() for run in v["runs"]},
                      key=str)
     return {"command": args.command, "commit": commit(), "runs_made_by": [{"command": c, "commit": h} for c, h in made_by],
@@ -310,7 +324,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stage1-checkpoint", default=str(REPO / "checkpoints" / "stage1_tiny" / "model.pt"))
     parser.add_argument("--train-sequences", nargs="+", default=list(TRAIN_SEQUENCES))
     parser.add_argument("--val-sequences", nargs="+", default=list(VAL_SEQUENCES))
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(ALL),
+                        help="the variants to run (default: all of VARIANTS; LEVERS only when named)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--steps", type=int, default=400, help="optimiser steps of every run (400)")
     parser.add_argument("--preset", default=None, help="the VoxFormer variants' preset (default: small)")

@@ -2,6 +2,7 @@
 schema of results/ablations.json, a finished run is not trained again, and notebook 08 states what
 the committed results show."""
 
+import dataclasses
 import importlib.util
 import json
 import re
@@ -216,3 +217,16 @@ def test_claims_are_decided_from_every_seed():
     assert claims["Cross-attention helps"] == "within the seed spread"
     assert claims["Self-attention helps"] == "does not hold"
     assert claims["VoxFormer-T beats VoxFormer-S"] == "not measured yet"
+
+
+def test_the_levers_change_one_thing_and_keep_the_config_consistent():
+    ablate = _ablate()
+    reference = ablate.section(ablate.VARIANTS["voxformer_s"], "lite0", None, m_out="s1.pt").model_config()
+    wide = ablate.section(ablate.LEVERS["wide"], "lite0", None, m_out="s1.pt").model_config()
+    wide.check()  # the image features keep the queries' width
+    assert (reference.d, reference.ffn_dim, reference.backbone.out_channels) == (32, 64, 32)
+    assert (wide.d, wide.ffn_dim, wide.backbone.out_channels) == (64, 128, 64)
+    assert dataclasses.replace(wide, d=32, ffn_dim=64, backbone=reference.backbone) == reference
+    points = ablate.section(ablate.LEVERS["eight_points"], "lite0", None, m_out="s1.pt").model_config()
+    assert dataclasses.replace(points, points=4) == reference and points.points == 8
+    assert not set(ablate.LEVERS) & set(ablate.VARIANTS)  # a default run is the paper's table alone
