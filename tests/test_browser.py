@@ -142,7 +142,7 @@ def open_notebook(page, url: str, timeout_s: float) -> None:
 
 def run_all_cells(page, timeout_s: float, start_s: float = 30.0) -> None:
     """Run > Run All Cells, then wait until every cell ran. A cell must start (its prompt [*]
-    or a number) within `start_s`; otherwise the click is tried again, twice at most."""
+    or a number) within `start_s`; otherwise the click is tried again, twice at most, then it fails."""
     prompts = page.locator(".jp-CodeCell .jp-InputPrompt")
 
     def started() -> bool:
@@ -157,6 +157,8 @@ def run_all_cells(page, timeout_s: float, start_s: float = 30.0) -> None:
         if started():
             break
         page.keyboard.press("Escape")  # a dialog the kernel's state may have opened
+    else:
+        raise AssertionError(f"three clicks of Run All started no cell within {start_s} s each")
     wait_ran(page, timeout_s)
 
 
