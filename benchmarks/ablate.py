@@ -33,8 +33,9 @@ LMSCNet* at paper size; and raw-depth M_in itself (no training, no semantics).
 The levers (`LEVERS`, run only when named, best with `--preset lite0` beside the reference
 `voxformer_s` at the same preset): stage 2 closer to the paper's, one change at a time, to
 measure on short runs what a longer training should spend its steps on: the paper's 8
-sampling points per head instead of 4; twice the width, d = 64 for the queries, the image
-features (the backbone's FPN output) and the voxels, the feed-forward layers 2 d wide.
+sampling points per head instead of 4; the paper's two self-attention layers instead of one;
+twice the width, d = 64 for the queries, the image features (the backbone's FPN output) and
+the voxels, the feed-forward layers 2 d wide.
 """
 
 from __future__ import annotations
@@ -92,6 +93,7 @@ VARIANTS = {
 }
 LEVERS = {
     "eight_points": Variant("8 sampling points per head and frame, the paper's, instead of 4", options={"points": 8}),
+    "two_self": Variant("2 self-attention layers, the paper's, instead of 1", options={"n_self": 2}),
     "wide": Variant("d = 64: twice the width of the queries, the image features and the voxels", width=64),
 }
 ALL = {**VARIANTS, **LEVERS}

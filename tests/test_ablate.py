@@ -229,4 +229,6 @@ def test_the_levers_change_one_thing_and_keep_the_config_consistent():
     assert dataclasses.replace(wide, d=32, ffn_dim=64, backbone=reference.backbone) == reference
     points = ablate.section(ablate.LEVERS["eight_points"], "lite0", None, m_out="s1.pt").model_config()
     assert dataclasses.replace(points, points=4) == reference and points.points == 8
+    two_self = ablate.section(ablate.LEVERS["two_self"], "lite0", None, m_out="s1.pt").model_config()
+    assert dataclasses.replace(two_self, n_self=1) == reference and (two_self.n_self, reference.n_cross) == (2, 3)
     assert not set(ablate.LEVERS) & set(ablate.VARIANTS)  # a default run is the paper's table alone
