@@ -53,7 +53,7 @@ import torch
 
 from measure import in_child, machine
 
-from voxformer_edu import checkpoint, data, evaluation, export, files, kitti, metrics, pipeline, train
+from voxformer_edu import backbone, checkpoint, data, evaluation, export, files, kitti, metrics, pipeline, train
 from voxformer_edu.attention_core import CORES
 
 REPO = Path(__file__).resolve().parent.parent
@@ -201,6 +201,19 @@ def train_config(name: str, seed: int, args, run: Path) -> train.TrainConfig:
         warmup_steps=max(1, round(args.steps / 12)), seed=seed, checkpoint_every=50, out=str(run))
 
 
+def image_side(cfg: train.TrainConfig) -> dict:
+    """The run's image trunk: "backbone" ("efficientnet-lite0", "resnet-18/16" for depth 18 at
+    base width 16; None for a model that reads no image), "pretrained" (starts from ImageNet
+    weights) and "frozen" (no trunk parameter trains and no BatchNorm updates: its output is
+    the image's alone, cached in training)."""
+    config = getattr(cfg.model.model_config(), "backbone", None)
+    if config is None:
+        return {"backbone": None, "pretrained": None, "frozen": None}
+    name = config.architecture if config.architecture != "resnet" else f"resnet-{config.depth}/{config.base_width}"
+    return {"backbone": name, "pretrained": config.pretrained is not None,
+            "frozen": backbone.ImageBackbone(config).trunk.fully_frozen}
+
+
 def scores(results: dict) -> dict:
     """{range: {"iou", "precision", "recall", "miou"}} as fractions (miou None without semantics)."""
     plain = metrics.results_to_json(results)["ranges"]
@@ -249,7 +262,8 @@ def run_one(name: str, seed: int, args) -> Path:
         return result
     entry = {"seed": seed, "command": args.command, "commit": commit()}
     if v.model is None:
-        entry.update(ranges=raw_depth_scores(args), step_seconds=None, peak_memory_mib=None, train_seconds=None)
+        entry.update(ranges=raw_depth_scores(args), backbone=None, pretrained=None, frozen=None, step_seconds=None,
+                     peak_memory_mib=None, train_seconds=None)
     else:
         if v.proposals == "m_in":
             m_in_proposals(args)
@@ -261,7 +275,8 @@ def run_one(name: str, seed: int, args) -> Path:
             entry["train_seconds"] = None if resume else round(time.perf_counter() - t0, 1)  # a resumed run: unknown
         entry["ranges"] = scores(evaluation.evaluate_checkpoint(run / "model.pt", args.dataset, args.val_sequences,
                                                                 device="cpu"))
-        entry.update(timed_step(name, cfg.model.preset, args), steps=cfg.steps, preset=cfg.model.preset,
+        entry.update(**image_side(cfg), **timed_step(name, cfg.model.preset, args), steps=cfg.steps,
+                     preset=cfg.model.preset,
                      attention_core=attention_core_of(v, cfg.model.preset, args.attention_core))
     write_json(result, entry)
     return result

@@ -2,6 +2,7 @@
 schema of results/ablations.json, a finished run is not trained again, and notebook 08 states what
 the committed results show."""
 
+import argparse
 import dataclasses
 import importlib.util
 import json
@@ -232,3 +233,15 @@ def test_the_levers_change_one_thing_and_keep_the_config_consistent():
     two_self = ablate.section(ablate.LEVERS["two_self"], "lite0", None, m_out="s1.pt").model_config()
     assert dataclasses.replace(two_self, n_self=1) == reference and (two_self.n_self, reference.n_cross) == (2, 3)
     assert not set(ablate.LEVERS) & set(ablate.VARIANTS)  # a default run is the paper's table alone
+
+
+def test_every_run_records_its_image_trunk():
+    ablate = _ablate()
+    args = argparse.Namespace(runs="runs", stage1_checkpoint="s1.pt", dataset="data", train_sequences=["00"],
+                              steps=10, attention_core=None, preset=None)
+    side = {name: ablate.image_side(ablate.train_config(name, 0, args, Path("run"))) for name in ("voxformer_s", "lmscnet")}
+    assert side["voxformer_s"] == {"backbone": "resnet-18/16", "pretrained": False, "frozen": False}  # small: from scratch
+    assert side["lmscnet"] == {"backbone": None, "pretrained": None, "frozen": None}  # reads no image
+    args.preset = "lite0"
+    assert ablate.image_side(ablate.train_config("voxformer_s", 0, args, Path("run"))) == {
+        "backbone": "efficientnet-lite0", "pretrained": True, "frozen": True}
