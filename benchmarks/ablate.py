@@ -20,9 +20,11 @@ per range (fractions in [0, 1]), the median time of one training step, the peak 
 process and what a step adds to it, measured in a fresh process on frame 0 of the bundled
 sample (`bench_step.step_cost`; beside another run, the time is that of a shared machine:
 `--retime` measures it again, alone on the machine, once all runs are done). At
-the end every result under RUNS is gathered into results/ablations.json, with the runs'
-commands and commits, the machine and the paper's rows. Two invocations with disjoint seeds or
-variants run side by side.
+the end every result under RUNS is gathered into results/ablations.json (`--results`), with
+the runs' commands and commits, the machine and the paper's rows. A run that `--results`
+already records, made with the same sequences, steps, preset and attention core, is written
+back into RUNS and kept (`restore`): a table fills in over sittings that keep only that file.
+Two invocations with disjoint seeds or variants run side by side.
 
 The variants (`VARIANTS`): the reference VoxFormer-S small; without depth correction (raw-depth
 M_in pooled to 0.4 m as the proposals); random proposals (as many voxels as M_out proposes,
@@ -310,6 +312,40 @@ def m_in_proposals(args) -> None:
         done.write_text("written by benchmarks/ablate.py\n")
 
 
+def restore(args) -> list[Path]:
+    """Writes back the result.json of every run that `--results` records and the runs folder
+    lacks (an earlier sitting's, its folder gone) where it was made as this command would make
+    it: the same training and validation sequences, and for a trained variant the same steps,
+    preset and attention core. Such a run is not trained again and `collect` keeps it, so a
+    table can fill in over sittings that keep only the results file. Returns the files written."""
+    path = Path(args.results)
+    if not path.exists():
+        return []
+    recorded = json.loads(path.read_text())
+    if [recorded.get(k) for k in ("train_sequences", "val_sequences")] != [list(args.train_sequences),
+                                                                          list(args.val_sequences)]:
+        return []
+    written = []
+    for name, variant in recorded.get("variants", {}).items():
+        for entry in variant["runs"] if name in ALL else []:
+            result = Path(args.runs) / name / f"seed_{entry['seed']}" / "result.json"
+            if not result.exists() and made_alike(entry, ALL[name], args):
+                result.parent.mkdir(parents=True, exist_ok=True)
+                write_json(result, entry)
+                written.append(result)
+    return written
+
+
+def made_alike(entry: dict, v: Variant, args) -> bool:
+    """Whether a recorded run has the steps, preset and attention core this command gives the
+    variant (always, for the untrained raw-depth row)."""
+    if v.model is None:
+        return True
+    name = preset(v, args)
+    core = attention_core_of(v, name, args.attention_core)
+    return (entry.get("steps"), entry.get("preset")) == (args.steps, name) and core in (None, recorded_core(entry))
+
+
 def commit() -> str | None:
     """The repository's HEAD, or None outside a git checkout."""
     try:
@@ -335,7 +371,8 @@ def collect(args) -> dict:
             "val_sequences": list(args.val_sequences), "paper": PAPER, "variants": variants}
 
 
-def main(argv: list[str] | None = None) -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line (`argv`, None: sys.argv's), and the command itself as "command"."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", default="data/synth", help="root with the training and validation sequences")
     parser.add_argument("--stage1-checkpoint", default=str(REPO / "checkpoints" / "stage1_tiny" / "model.pt"))
@@ -357,10 +394,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     args.command = " ".join(["python", "benchmarks/ablate.py", *(sys.argv[1:] if argv is None else argv)])
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     torch.set_num_threads(1)
     if args.child:  # a fresh process per timing: no memory reused from the training
         print(json.dumps(step_cost(args.child, args.preset, args.repeats, args.attention_core)))
         return
+    for path in restore(args):
+        print(f"kept from {args.results}: {path}")
     if args.retime:
         for name in args.variants:
             retime(name, args)

@@ -83,6 +83,16 @@ def test_variants_train_score_and_time_into_the_schema(tmp_path):
     assert {name for name, run in retimed.items() if "retimed_by" in run} == {"m_in_proposals", "no_self_attention"}
     assert retimed["no_self_attention"]["retimed_by"] == " ".join(["python", "benchmarks/ablate.py", *argv, "--retime"])
     check_schema(json.loads(results.read_text()), ablate)
+    # a later sitting with only the results file: runs made alike are written back and kept, not trained again
+    later = [*argv[:argv.index("--runs")], "--runs", str(tmp_path / "later"), "--results", str(results)]
+    ablate.main(later)
+    assert not list((tmp_path / "later").rglob("*.pt"))
+    assert json.loads(results.read_text())["variants"] == {
+        name: {**variant, "runs": [retimed[name]]} for name, variant in payload["variants"].items()}
+    # ...and a run made otherwise (another number of steps) is not: only the untrained raw-depth row matches
+    other = ablate.parse_args([*later[:later.index("--runs")], "--steps", "2", "--runs", str(tmp_path / "other"),
+                               "--results", str(results)])
+    assert [p.parent.parent.name for p in ablate.restore(other)] == ["m_in"]
 
 
 @pytest.mark.parametrize("recorded, option, message", [
