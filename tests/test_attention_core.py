@@ -375,7 +375,7 @@ def test_the_default_core_is_fast():
 @pytest.mark.parametrize("dims", [2, 3])
 def test_an_unknown_core_is_named(dims):
     shapes = [(3, 4)] if dims == 2 else [(3, 4, 2)]
-    with pytest.raises(ValueError, match=r"core='cuda': expected one of \('reference', 'fast', 'compiled'\)"):
+    with pytest.raises(ValueError, match=r"core must be one of \('reference', 'fast', 'compiled'\), got 'cuda'"):
         OPS[dims](*random_inputs(shapes), core="cuda")
 
 

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from voxformer_edu.attention_core import CORES, deformable_attention_core, deformable_attention_core_3d
+from voxformer_edu.attention_core import check_core, deformable_attention_core, deformable_attention_core_3d
 from voxformer_edu.geometry import Camera
 from voxformer_edu.grid import VoxelGrid
 from voxformer_edu.ops import Dropout
@@ -46,11 +46,6 @@ __all__ = [
 
 # ----------------------------------------------------------------------------------------
 # Eq. 4: deformable cross-attention over the hit views
-
-
-def _check_core_name(core: str) -> None:
-    if core not in CORES:
-        raise ValueError(f"core must be one of {CORES}, got {core!r}")
 
 
 def _ring_offsets(heads: int, points: int) -> Tensor:
@@ -78,7 +73,7 @@ class DeformableCrossAttention(nn.Module):
         super().__init__()
         if d % heads:
             raise ValueError(f"d={d} must be divisible by heads={heads}")
-        _check_core_name(core)
+        check_core(core)
         self.d, self.heads, self.points = d, heads, points
         self.core = core  # the implementation of Eq. 3 (`attention_core.CORES`)
         self.sampling_offsets = nn.Linear(d, heads * points * 2)  # δp, feature-map pixels
@@ -245,7 +240,7 @@ class DeformableSelfAttention3D(nn.Module):
         super().__init__()
         if d % heads:
             raise ValueError(f"d={d} must be divisible by heads={heads}")
-        _check_core_name(core)
+        check_core(core)
         self.d, self.heads, self.points = d, heads, points
         self.core = core  # the implementation of Eq. 3 (`attention_core.CORES`)
         self.sampling_offsets = nn.Linear(d, heads * points * 3)  # δp, voxels

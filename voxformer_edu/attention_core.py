@@ -31,7 +31,7 @@ from torch import Tensor
 
 from voxformer_edu.ops import compiled, fast
 
-__all__ = ["CORES", "deformable_attention_core", "deformable_attention_core_3d", "deformable_attention_core_reference"]
+__all__ = ["CORES", "check_core", "deformable_attention_core", "deformable_attention_core_3d", "deformable_attention_core_reference"]
 
 CORES = ("reference", "fast", "compiled")  # the implementations of Eq. 3 (`core`; see the module docstring)
 
@@ -130,9 +130,10 @@ def _run(core: str, value: Tensor, spatial_shapes: Tensor, sampling_locations: T
     return compiled.deformable_core(value, shapes, sampling_locations, attention_weights)
 
 
-def _check_name(core: str) -> None:
+def check_core(core: str, name: str = "core") -> None:
+    """Raises ValueError naming `name` unless `core` is one of `CORES`."""
     if core not in CORES:
-        raise ValueError(f"core={core!r}: expected one of {CORES}")
+        raise ValueError(f"{name} must be one of {CORES}, got {core!r}")
 
 
 def deformable_attention_core(
@@ -160,7 +161,7 @@ def deformable_attention_core(
         heads concatenated. Differentiable in all three tensor inputs ("fast" and
         "compiled" once: no gradients of gradients).
     """
-    _check_name(core)
+    check_core(core)
     _check_core(value, spatial_shapes, sampling_locations, attention_weights, dims=2)
     return _run(core, value, spatial_shapes, sampling_locations, attention_weights)
 
@@ -189,6 +190,6 @@ def deformable_attention_core_3d(
         heads concatenated. Differentiable in all three tensor inputs ("fast" and
         "compiled" once: no gradients of gradients).
     """
-    _check_name(core)
+    check_core(core)
     _check_core(value, spatial_shapes, sampling_locations, attention_weights, dims=3)
     return _run(core, value, spatial_shapes, sampling_locations, attention_weights)

@@ -55,7 +55,7 @@ from torch import Tensor
 
 from voxformer_edu import geometry, queries
 from voxformer_edu.attention import CrossAttentionLayer, SelfAttentionLayer
-from voxformer_edu.attention_core import CORES
+from voxformer_edu.attention_core import check_core
 from voxformer_edu.backbone import ImageBackbone, ImageBackboneConfig
 from voxformer_edu.geometry import Camera
 from voxformer_edu.grid import BENCHMARK_GRID, QUERY_GRID, VoxelGrid
@@ -179,8 +179,7 @@ def check_config(config: VoxFormerConfig) -> None:
         raise ValueError(f"VoxFormerConfig: frame_offsets must start with 0 (the current frame), got {config.frame_offsets}")
     if config.proposals not in queries.STRATEGIES:
         raise ValueError(f"VoxFormerConfig: proposals must be one of {queries.STRATEGIES}, got {config.proposals!r}")
-    if config.attention_core not in CORES:
-        raise ValueError(f"VoxFormerConfig: attention_core must be one of {CORES}, got {config.attention_core!r}")
+    check_core(config.attention_core, "VoxFormerConfig: attention_core")
     for name in ("n_cross", "n_self"):
         if not isinstance(getattr(config, name), int) or getattr(config, name) < 0:
             raise ValueError(f"VoxFormerConfig: {name} must be an int >= 0 (0: no such layer), got {getattr(config, name)!r}")
