@@ -47,7 +47,7 @@ from voxformer_edu.occupancy import LMSCNet, LMSCNetConfig, OccupancyConfig, Occ
 __all__ = [
     "Model", "MODELS", "SEMANTIC", "FORMAT", "model_config", "build_model", "kind_of", "config_to_dict",
     "config_from_dict", "FLOAT16_WEIGHTS", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "load_model",
-    "check_kind", "portable_path", "resolve_recorded_path", "m_out_source",
+    "check_kind", "portable_path", "resolve_recorded_path", "m_out_source", "load_semantic",
 ]
 
 FORMAT = 2  # the checkpoint layout written here (format 1, the trainer's settings alone, is refused: see above)
@@ -361,3 +361,19 @@ def m_out_source(model: nn.Module, state: dict, path, stage1_checkpoint=None, pr
         stage1_checkpoint, proposals_dir = (None, source) if source.is_dir() else (source, None)
     stage1 = None if stage1_checkpoint is None else load_model(stage1_checkpoint, device, kind="occupancy")
     return {"stage1": stage1, "proposals_dir": proposals_dir}
+
+
+def load_semantic(path, stage1_checkpoint=None, proposals_dir=None, device=None,
+                  instead: str = "") -> tuple[nn.Module, dict]:
+    """A trained semantic model (VoxFormer-S/T or LMSCNet*) from its checkpoint at `path`, on
+    `device` in eval mode, and where it gets its M_out as `data.frames_for`'s keywords
+    (`m_out_source`, from the sources given or the one it was trained with).
+
+    Raises:
+        ValueError: the checkpoint holds an occupancy network (the message ends with `instead`,
+            what to use for one), or one of `m_out_source`'s.
+    """
+    state = load_checkpoint(path)
+    model = model_from_checkpoint(state, device, str(path))
+    check_kind(model, SEMANTIC, f"{path}{instead}")
+    return model, m_out_source(model, state, path, stage1_checkpoint, proposals_dir, device)

@@ -17,7 +17,7 @@ from torch.utils.data import Dataset, default_collate
 from tqdm import tqdm
 
 from voxformer_edu import geometry, kitti, metrics
-from voxformer_edu.checkpoint import SEMANTIC, check_kind, load_checkpoint, m_out_source, model_from_checkpoint
+from voxformer_edu.checkpoint import check_kind, load_semantic
 from voxformer_edu.data import frames_for
 from voxformer_edu.distributed import World, default_device, sum_over_ranks
 
@@ -121,11 +121,8 @@ def evaluate_checkpoint(checkpoint, dataset, sequences, stage1_checkpoint=None, 
         {range_m: `metrics.SSCMetrics.compute()` dict} for 12.8, 25.6 and 51.2 m
         (`metrics.check_scored`: an error where no voxel is scored).
     """
-    device = default_device(device)
-    state = load_checkpoint(checkpoint)
-    model = model_from_checkpoint(state, device, str(checkpoint))
-    check_kind(model, SEMANTIC, f"{checkpoint} (score an occupancy network with `evaluate_stage1`)")
-    source = m_out_source(model, state, checkpoint, stage1_checkpoint, proposals_dir, device)
+    model, source = load_semantic(checkpoint, stage1_checkpoint, proposals_dir, default_device(device),
+                                  " (score an occupancy network with `evaluate_stage1`)")
     frames = frames_for(model, dataset, sequences, keys=(model.scored_against,), depth_dir=depth_dir,
                         progress=progress, **source)
     results = evaluate(model, frames, progress=progress)

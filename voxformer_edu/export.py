@@ -15,8 +15,7 @@ from torch.utils.data import default_collate
 from tqdm import tqdm
 
 from voxformer_edu import geometry, kitti
-from voxformer_edu.checkpoint import (SEMANTIC, check_kind, load_checkpoint, load_model, model_from_checkpoint,
-                                     m_out_source)
+from voxformer_edu.checkpoint import load_model, load_semantic
 from voxformer_edu.data import SemanticKittiSSC, frames_for, m_in_of, m_out_of
 from voxformer_edu.distributed import default_device
 
@@ -87,11 +86,8 @@ def predict_labels(checkpoint, dataset, sequences, out, stage1_checkpoint=None, 
     Returns:
         The paths written, in order.
     """
-    device = default_device(device)
-    state = load_checkpoint(checkpoint)
-    model = model_from_checkpoint(state, device, str(checkpoint))
-    check_kind(model, SEMANTIC, f"{checkpoint} (predictions of classes; `predict_proposals` writes stage 1's M_out)")
-    source = m_out_source(model, state, checkpoint, stage1_checkpoint, proposals_dir, device)
+    model, source = load_semantic(checkpoint, stage1_checkpoint, proposals_dir, default_device(device),
+                                  " (predictions of classes; `predict_proposals` writes stage 1's M_out)")
     written = []
     for sequence in kitti.sequence_names(sequences):
         frames = frames_for(model, dataset, [sequence], depth_dir=depth_dir, targets=False,
