@@ -162,6 +162,14 @@ def test_an_ablation_trains_on_raw_depth_proposals_and_scores_with_them(tmp_path
                                        proposals_dir=root)
 
 
+def test_scoring_or_exporting_classes_of_an_occupancy_network_says_what_to_use():
+    with pytest.raises(ValueError, match=r"model.pt \(score an occupancy network with `evaluate_stage1`\): needs "
+                                         r"'lmscnet' or 'voxformer-s' or 'voxformer-t', got stage 1"):
+        evaluation.evaluate_checkpoint(STAGE1, SAMPLE, ["00"], device="cpu")
+    with pytest.raises(ValueError, match=r"\(predictions of classes; `predict_proposals` writes stage 1's M_out\)"):
+        export.predict_labels(STAGE1, SAMPLE, ["00"], "unused", device="cpu")
+
+
 def test_stage2_loss_is_the_release_sum_by_hand():
     """Uniform logits (p = 1/20 for every class) on 4 scored voxels, empty, empty, road, building (and one
     ignored): CE = log 20 whatever the weights; sem_scal per present class c: precision n_c / 4, recall 1/20,
