@@ -26,7 +26,7 @@ from tqdm import tqdm
 from voxformer_edu import geometry, kitti
 from voxformer_edu.grid import QUERY_GRID
 
-__all__ = ["SemanticKittiSSC", "m_in_of", "m_out_of", "Stage1Frames", "Stage2Frames", "frames_for"]
+__all__ = ["SemanticKittiSSC", "m_in_of", "m_out_of", "packed_m_out", "Stage1Frames", "Stage2Frames", "frames_for"]
 
 M_OUT_BYTES = QUERY_GRID.n_voxels // 8  # 32,768: one packed M_out
 
@@ -156,6 +156,26 @@ def m_out_of(stage1, m_in) -> np.ndarray:
     return stage1.predict_batch(batch)[0].cpu().numpy()  # (128, 128, 16)
 
 
+def packed_m_out(stage1, depth: Dataset, rows=None, progress: bool = True) -> np.ndarray:
+    """M_out of frames with depth maps, packed (`kitti.pack_bits`).
+
+    Args:
+        stage1: the occupancy network (eval mode).
+        depth: items with "depth", "P2" and "Tr" (`SemanticKittiSSC` with a depth_dir).
+        rows: the items to compute (default all); the others stay zero (the trainer's
+            processes each compute a share and sum them).
+        progress: show a progress bar.
+
+    Returns:
+        uint8 array (len(depth), 32768), row i item i's M_out (128, 128, 16) in bits.
+    """
+    packed = np.zeros((len(depth), M_OUT_BYTES), np.uint8)  # (n, 32768)
+    rows = range(len(depth)) if rows is None else rows
+    for i in tqdm(rows, desc="stage 1 -> M_out", unit="frame", disable=not progress):
+        packed[i] = kitti.pack_bits(m_out_of(stage1, m_in_of(depth[i])))
+    return packed
+
+
 class Stage1Frames(Dataset):
     """Stage-1 items: M_in and the targets, computed once per frame and kept in memory.
 
@@ -229,11 +249,7 @@ class Stage2Frames(Dataset):
         self.proposals_dir = None if proposals_dir is None else Path(proposals_dir)
         self.packed = m_out
         if stage1 is not None:
-            depth = self.depth_frames(depth_dir)
-            self.packed = np.zeros((len(depth), M_OUT_BYTES), np.uint8)  # (n, 32768)
-            with tqdm(range(len(depth)), desc="stage 1 -> M_out", unit="frame", disable=not progress) as bar:
-                for i in bar:
-                    self.packed[i] = kitti.pack_bits(m_out_of(stage1, m_in_of(depth[i])))
+            self.packed = packed_m_out(stage1, self.depth_frames(depth_dir), progress=progress)
         if self.packed is not None and self.packed.shape != (len(self.frames), M_OUT_BYTES):
             raise ValueError(f"Stage2Frames: m_out must be ({len(self.frames)}, {M_OUT_BYTES}) packed rows, "
                              f"got {self.packed.shape}")

@@ -84,7 +84,7 @@ from tqdm import tqdm
 from voxformer_edu import distributed, files, kitti, losses
 from voxformer_edu.checkpoint import (_first_line, build_model, load_checkpoint, load_model, model_config,
                                      portable_path, resolve_recorded_path, save_checkpoint)
-from voxformer_edu.data import M_OUT_BYTES, SemanticKittiSSC, frames_for, m_in_of, m_out_of
+from voxformer_edu.data import SemanticKittiSSC, frames_for, packed_m_out
 from voxformer_edu.distributed import World
 from voxformer_edu.evaluation import evaluate, scalar_scores
 
@@ -507,11 +507,7 @@ def _shared_m_out(stage1, cfg: TrainConfig, sequences, world: World, progress: b
     rows are summed over the processes, so that every one holds them all."""
     depth = SemanticKittiSSC(cfg.dataset, sequences, depth_dir=cfg.depth_dir, images=False, targets=False,
                              labelled=True)
-    packed = np.zeros((len(depth), M_OUT_BYTES), np.uint8)  # (n, 32768), this rank's rows filled
-    with tqdm(range(world.rank, len(depth), world.size), desc="stage 1 -> M_out", unit="frame",
-              disable=not progress) as bar:
-        for i in bar:
-            packed[i] = kitti.pack_bits(m_out_of(stage1, m_in_of(depth[i])))
+    packed = packed_m_out(stage1, depth, range(world.rank, len(depth), world.size), progress)  # this rank's rows
     return distributed.sum_over_ranks(packed, world)
 
 
