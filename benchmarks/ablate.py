@@ -37,7 +37,7 @@ The levers (`LEVERS`, run only when named, best with `--preset lite0` beside the
 measure on short runs what a longer training should spend its steps on: the paper's 8
 sampling points per head instead of 4; the paper's two self-attention layers instead of one;
 twice the width, d = 64 for the queries, the image features (the backbone's FPN output) and
-the voxels, the feed-forward layers 2 d wide.
+the voxels, the feed-forward layers 2 d wide; Lite0's last stage fine-tuned (no feature cache).
 """
 
 from __future__ import annotations
@@ -75,6 +75,7 @@ class Variant:
     options: dict = field(default_factory=dict)  # fields of the model config to replace (the section's options)
     proposals: str = "m_out"  # VoxFormer's M_out source: "m_out" (stage 1) or "m_in" (raw depth, no correction)
     width: int | None = None  # d of queries, image features and voxels (FFN 2 d); None: the preset's
+    backbone: dict = field(default_factory=dict)  # fields of the image backbone's config to replace
 
 
 VARIANTS = {
@@ -96,6 +97,8 @@ VARIANTS = {
 LEVERS = {
     "eight_points": Variant("8 sampling points per head and frame, the paper's, instead of 4", options={"points": 8}),
     "two_self": Variant("2 self-attention layers, the paper's, instead of 1", options={"n_self": 2}),
+    "finetune_last_stage": Variant("Lite0's last stage (blocks 8-10) fine-tuned: its trunk runs every step, uncached",
+                                   backbone={"frozen_stages": 4}),
     "wide": Variant("d = 64: twice the width of the queries, the image features and the voxels", width=64),
 }
 ALL = {**VARIANTS, **LEVERS}
@@ -177,6 +180,8 @@ def section(v: Variant, preset_name: str, core: str | None, m_out: str | None = 
     options = {**v.options, **({"attention_core": core} if core is not None and hasattr(config, "attention_core") else {})}
     if v.width is not None:  # one width for the features the queries read and the queries themselves
         options.update(d=v.width, ffn_dim=2 * v.width, backbone=dataclasses.replace(config.backbone, out_channels=v.width))
+    if v.backbone:
+        options["backbone"] = dataclasses.replace(options.get("backbone", config.backbone), **v.backbone)
     source = {"m_out": m_out} if m_out is not None and "m_out" in _settings(v) else {}
     return train.recipe(v.model, preset_name, options=options, class_weights="dataset", **source)
 
@@ -363,7 +368,8 @@ def collect(args) -> dict:
                       key=lambda r: r["seed"])
         if runs:
             variants[name] = {"description": v.description, "model": v.model, "model_options": v.options,
-                              "proposals": v.proposals, "runs": runs, **({"width": v.width} if v.width else {})}
+                              "proposals": v.proposals, "runs": runs, **({"width": v.width} if v.width else {}),
+                              **({"backbone_options": v.backbone} if v.backbone else {})}
     made_by = sorted({(run.get("command"), run.get("commit")) for v in variants.values() for run in v["runs"]},
                      key=str)
     return {"command": args.command, "commit": commit(), "runs_made_by": [{"command": c, "commit": h} for c, h in made_by],

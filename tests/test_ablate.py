@@ -242,6 +242,9 @@ def test_the_levers_change_one_thing_and_keep_the_config_consistent():
     assert dataclasses.replace(points, points=4) == reference and points.points == 8
     two_self = ablate.section(ablate.LEVERS["two_self"], "lite0", None, m_out="s1.pt").model_config()
     assert dataclasses.replace(two_self, n_self=1) == reference and (two_self.n_self, reference.n_cross) == (2, 3)
+    tuned = ablate.section(ablate.LEVERS["finetune_last_stage"], "lite0", None, m_out="s1.pt").model_config()
+    assert dataclasses.replace(tuned, backbone=reference.backbone) == reference
+    assert dataclasses.replace(tuned.backbone, frozen_stages=5) == reference.backbone and tuned.backbone.frozen_stages == 4
     assert not set(ablate.LEVERS) & set(ablate.VARIANTS)  # a default run is the paper's table alone
 
 
@@ -255,3 +258,4 @@ def test_every_run_records_its_image_trunk():
     args.preset = "lite0"
     assert ablate.image_side(ablate.train_config("voxformer_s", 0, args, Path("run"))) == {
         "backbone": "efficientnet-lite0", "pretrained": True, "frozen": True}
+    assert ablate.image_side(ablate.train_config("finetune_last_stage", 0, args, Path("run")))["frozen"] is False
