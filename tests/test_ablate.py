@@ -16,6 +16,7 @@ import torch
 from voxformer_edu import pipeline
 from voxformer_edu.model import VoxFormerConfig
 
+RANGES = ("12.8", "25.6", "51.2")
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "data_samples"
 
@@ -259,3 +260,24 @@ def test_every_run_records_its_image_trunk():
     assert ablate.image_side(ablate.train_config("voxformer_s", 0, args, Path("run"))) == {
         "backbone": "efficientnet-lite0", "pretrained": True, "frozen": True}
     assert ablate.image_side(ablate.train_config("finetune_last_stage", 0, args, Path("run")))["frozen"] is False
+
+
+def test_the_research_page_reads_the_lever_table_from_its_file():
+    """docs/research.md's lever table is results/levers.json's, and its claims hold there: 8 points are below
+    the reference at every range, fine-tuning Lite0's last stage and d = 64 above it in IoU and mIoU."""
+    payload = json.loads((ROOT / "results" / "levers.json").read_text())
+    runs = {name: v["runs"][0] for name, v in payload["variants"].items()}
+    page = (ROOT / "docs" / "research.md").read_text()
+    for name, run in runs.items():
+        label = "`lite0` (the reference)" if name == "voxformer_s" else f"`{name}`"
+        row = " | ".join([label, *(" / ".join(f"{100 * run['ranges'][r][k]:.2f}" for r in RANGES)
+                                   for k in ("iou", "miou")),
+                          f"{run['step_seconds']:.2f} s", f"{run['peak_memory_mib']:.0f} MiB",
+                          f"{run['step_seconds'] / runs['voxformer_s']['step_seconds']:.2f}"])
+        assert f"| {row} |" in page, name
+    def gain(name, key):
+        return [runs[name]["ranges"][r][key] - runs["voxformer_s"]["ranges"][r][key] for r in RANGES]
+    assert max(gain("eight_points", "miou")) < 0
+    assert min(gain("finetune_last_stage", "iou") + gain("finetune_last_stage", "miou") + gain("wide", "iou")
+               + gain("wide", "miou")) > 0
+    assert runs["finetune_last_stage"]["frozen"] is False and runs["voxformer_s"]["frozen"] is True
