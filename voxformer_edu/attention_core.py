@@ -31,7 +31,10 @@ from torch import Tensor
 
 from voxformer_edu.ops import compiled, fast
 
-__all__ = ["CORES", "check_core", "deformable_attention_core", "deformable_attention_core_3d", "deformable_attention_core_reference"]
+__all__ = [
+    "CORES", "check_core", "deformable_attention_core", "deformable_attention_core_3d",
+    "deformable_attention_core_reference",
+]
 
 CORES = ("reference", "fast", "compiled")  # the implementations of Eq. 3 (`core`; see the module docstring)
 

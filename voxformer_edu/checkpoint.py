@@ -370,8 +370,8 @@ def load_semantic(path, stage1_checkpoint=None, proposals_dir=None, device=None,
     (`m_out_source`, from the sources given or the one it was trained with).
 
     Raises:
-        ValueError: the checkpoint holds an occupancy network (the message ends with `instead`,
-            what to use for one), or one of `m_out_source`'s.
+        ValueError: the checkpoint holds an occupancy network (the message names `path`,
+            then `instead`: what to use for one), or one of `m_out_source`'s.
     """
     state = load_checkpoint(path)
     model = model_from_checkpoint(state, device, str(path))
