@@ -263,21 +263,26 @@ def test_every_run_records_its_image_trunk():
 
 
 def test_the_research_page_reads_the_lever_table_from_its_file():
-    """docs/research.md's lever table is results/levers.json's, and its claims hold there: 8 points are below
-    the reference at every range, fine-tuning Lite0's last stage and d = 64 above it in IoU and mIoU."""
+    """docs/research.md's lever table is results/levers.json's (means over the seeds), and its claims hold there:
+    8 points are below the reference at every range; every seed of Lite0 with its last stage fine-tuned is above
+    every seed of the reference in mIoU at every range, and d = 64 above it in IoU and mIoU."""
     payload = json.loads((ROOT / "results" / "levers.json").read_text())
-    runs = {name: v["runs"][0] for name, v in payload["variants"].items()}
+    runs = {name: v["runs"] for name, v in payload["variants"].items()}
+
+    def mean(name, key, r=None):
+        return sum(run[key] if r is None else run["ranges"][r][key] for run in runs[name]) / len(runs[name])
+
     page = (ROOT / "docs" / "research.md").read_text()
-    for name, run in runs.items():
+    for name in runs:
         label = "`lite0` (the reference)" if name == "voxformer_s" else f"`{name}`"
-        row = " | ".join([label, *(" / ".join(f"{100 * run['ranges'][r][k]:.2f}" for r in RANGES)
-                                   for k in ("iou", "miou")),
-                          f"{run['step_seconds']:.2f} s", f"{run['peak_memory_mib']:.0f} MiB",
-                          f"{run['step_seconds'] / runs['voxformer_s']['step_seconds']:.2f}"])
+        row = " | ".join([label, ", ".join(str(run["seed"]) for run in runs[name]),
+                          *(" / ".join(f"{100 * mean(name, k, r):.2f}" for r in RANGES) for k in ("iou", "miou")),
+                          f"{mean(name, 'step_seconds'):.2f} s", f"{mean(name, 'peak_memory_mib'):.0f} MiB",
+                          f"{mean(name, 'step_seconds') / mean('voxformer_s', 'step_seconds'):.2f}"])
         assert f"| {row} |" in page, name
-    def gain(name, key):
-        return [runs[name]["ranges"][r][key] - runs["voxformer_s"]["ranges"][r][key] for r in RANGES]
-    assert max(gain("eight_points", "miou")) < 0
-    assert min(gain("finetune_last_stage", "iou") + gain("finetune_last_stage", "miou") + gain("wide", "iou")
-               + gain("wide", "miou")) > 0
-    assert runs["finetune_last_stage"]["frozen"] is False and runs["voxformer_s"]["frozen"] is True
+    for r in RANGES:
+        assert mean("eight_points", "miou", r) < mean("voxformer_s", "miou", r)
+        assert min(run["ranges"][r]["miou"] for run in runs["finetune_last_stage"]) > \
+            max(run["ranges"][r]["miou"] for run in runs["voxformer_s"])
+        assert min(mean("wide", k, r) - mean("voxformer_s", k, r) for k in ("iou", "miou")) > 0
+    assert [run["frozen"] for run in runs["finetune_last_stage"] + runs["voxformer_s"]] == [False, False, True, True]
