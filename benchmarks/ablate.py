@@ -283,8 +283,7 @@ def run_one(name: str, seed: int, args) -> Path:
         entry["ranges"] = scores(evaluation.evaluate_checkpoint(run / "model.pt", args.dataset, args.val_sequences,
                                                                 device="cpu"))
         entry.update(**image_side(cfg), **timed_step(name, cfg.model.preset, args), steps=cfg.steps,
-                     preset=cfg.model.preset,
-                     attention_core=attention_core_of(v, cfg.model.preset, args.attention_core))
+                     preset=cfg.model.preset, attention_core=attention_core_of(v, cfg.model.preset, args.attention_core))
     write_json(result, entry)
     return result
 
@@ -332,7 +331,9 @@ def restore(args) -> list[Path]:
         return []
     written = []
     for name, variant in recorded.get("variants", {}).items():
-        for entry in variant["runs"] if name in ALL else []:
+        if name not in ALL:  # a variant this script no longer has
+            continue
+        for entry in variant["runs"]:
             result = Path(args.runs) / name / f"seed_{entry['seed']}" / "result.json"
             if not result.exists() and made_alike(entry, ALL[name], args):
                 result.parent.mkdir(parents=True, exist_ok=True)
