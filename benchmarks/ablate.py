@@ -97,7 +97,7 @@ VARIANTS = {
 LEVERS = {
     "eight_points": Variant("8 sampling points per head and frame, the paper's, instead of 4", options={"points": 8}),
     "two_self": Variant("2 self-attention layers, the paper's, instead of 1", options={"n_self": 2}),
-    "finetune_last_stage": Variant("Lite0's last stage (blocks 8-10) fine-tuned: its trunk runs every step, uncached",
+    "finetune_last_stage": Variant("Lite0's last stage (blocks 8-10) fine-tuned, on blocks 0-7's cached output",
                                    backbone={"frozen_stages": 4}),
     "wide": Variant("d = 64: twice the width of the queries, the image features and the voxels", width=64),
 }

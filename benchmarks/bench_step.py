@@ -10,9 +10,10 @@ the median of `--repeats` steps; the forward pass alone is timed the same way. M
 child's peak resident set during the timed steps (VmHWM, reset just before them). Every
 preset runs with each implementation of the attention core given (`--cores`, set as the
 preset's `VoxFormerConfig.attention_core`; "fast" and "compiled" by default). A preset whose
-image trunk is frozen (`lite0`) runs with and without the trainer's feature cache
-(`ImageBackbone.cache_features`: the warm-up steps fill it, so the timed steps run the FPN
-only). Prints a Markdown table for the README.
+image trunk is frozen to stride 16 (`lite0`, or `lite0_finetune` to block 7) runs with and
+without the trainer's feature cache (`ImageBackbone.cache_features`: the warm-up steps fill
+it, so the timed steps run only the trained stages and the FPN). Prints a Markdown table for
+the README.
 """
 
 from __future__ import annotations
@@ -44,14 +45,15 @@ def step_cost(kind: str, config, repeats: int, m_in_proposals: bool = False, cac
         config: its `VoxFormerConfig` or `OccupancyConfig`.
         repeats: timed steps (and forward passes) after two warm-up steps.
         m_in_proposals: VoxFormer proposed by raw-depth M_in pooled to 0.4 m, not M_out.
-        cache: VoxFormer with a frozen trunk: keep its features per image as the trainer does
-            (`ImageBackbone.cache_features`; the warm-up steps fill it); False runs the trunk every step.
+        cache: VoxFormer whose trunk is frozen to stride 16: keep the frozen stages' output per
+            image as the trainer does (`ImageBackbone.cache_features`; the warm-up steps fill
+            it); False runs the whole trunk every step.
     """
     torch.manual_seed(0)
     stage1 = pipeline.load_model(checkpoint_path("stage1_tiny"), kind="occupancy")
     net = checkpoint.build_model(kind, config).train()
     if cache:
-        net.prepare_training()  # a frozen trunk's feature cache, as the trainer attaches it
+        net.prepare_training()  # the frozen stages' feature cache, as the trainer attaches it
     source = {"stage1": stage1} if "m_out" in net.reads else {}
     frames = data.frames_for(net, sample_root(), ["00"], keys=(net.target_key,), progress=False, **source)
     batch = torch.utils.data.default_collate([frames[0]])
@@ -117,10 +119,12 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for preset in args.presets:
         config = getattr(VoxFormerConfig, preset)()
-        frozen = ImageBackbone(config.backbone).trunk.fully_frozen
-        trunk = f"{config.backbone.architecture}{', frozen' if frozen else ''}"
+        image_trunk = ImageBackbone(config.backbone).trunk
+        frozen = ", frozen" if image_trunk.fully_frozen else (
+            f", frozen to stage {image_trunk.frozen_stages}" if image_trunk.cacheable else "")
+        trunk = f"{config.backbone.architecture}{frozen}"
         for core in args.cores:
-            for cache in ("cache", "none") if frozen else ("none",):
+            for cache in ("cache", "none") if image_trunk.cacheable else ("none",):
                 r = in_child(__file__, "--child", f"{preset},{core},{cache}", "--threads", str(args.threads),
                              "--repeats", str(args.repeats))
                 row = (f"| {preset} | {' x '.join(map(str, config.query_grid))} | {trunk} | "

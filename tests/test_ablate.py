@@ -246,6 +246,7 @@ def test_the_levers_change_one_thing_and_keep_the_config_consistent():
     tuned = ablate.section(ablate.LEVERS["finetune_last_stage"], "lite0", None, m_out="s1.pt").model_config()
     assert dataclasses.replace(tuned, backbone=reference.backbone) == reference
     assert dataclasses.replace(tuned.backbone, frozen_stages=5) == reference.backbone and tuned.backbone.frozen_stages == 4
+    assert tuned == VoxFormerConfig.lite0_finetune()  # the lever is the preset the retrained models use
     assert not set(ablate.LEVERS) & set(ablate.VARIANTS)  # a default run is the paper's table alone
 
 

@@ -268,8 +268,52 @@ def test_lite0_fine_tunes_its_last_stage_when_asked():
     trains = {name.split(".")[1] for name, p in backbone.lite0.named_parameters() if p.requires_grad}
     assert trains == {"8", "9", "10"}  # blocks 8..10: the last row of the trunk (BatchNorm weights stay frozen)
     assert not backbone.trunk.fully_frozen  # BatchNorm in eval, but the convolutions train
-    with pytest.raises(ValueError, match="cannot be cached"):
-        backbone.cache_features()
+    assert backbone.trunk.cacheable  # blocks 0..7 end at stride 16
+    earlier = ImageBackbone(ImageBackboneConfig.lite0(frozen_stages=3))  # frozen to block 4, stride 8
+    with pytest.raises(ValueError, match="frozen_stages=3 ends before stride 16.*cannot be cached"):
+        earlier.cache_features()
+
+
+@pytest.mark.parametrize("trunk", [
+    Lite0Trunk(ImageBackboneConfig.lite0(frozen_stages=-1)),
+    ImageBackbone(ImageBackboneConfig(depth=18, base_width=8, out_channels=8, frozen_stages=-1)).trunk,
+], ids=["lite0", "resnet-18/8"])
+def test_the_trunk_splits_after_any_stage(trunk):
+    torch.manual_seed(0)
+    trunk.eval()
+    images = torch.randn(2, 3, 37, 50)
+    whole = trunk(images)
+    for frozen in range(-1, len(trunk.STAGE_STRIDES)):
+        trunk.frozen_stages = frozen
+        prefix = trunk.frozen_part(images)
+        stride = trunk.STAGE_STRIDES[frozen] if frozen >= 0 else 1
+        assert prefix.shape[-2:] == (-(-37 // stride), -(-50 // stride)), frozen  # sizes round up
+        assert torch.equal(trunk.trained_part(prefix), whole), frozen
+        assert trunk.cacheable == (stride == 16)
+
+
+def test_the_cache_keeps_the_frozen_blocks_of_a_fine_tuned_lite0():
+    torch.manual_seed(0)
+    backbone = ImageBackbone(ImageBackboneConfig.lite0(frozen_stages=4)).train()
+    prefix_calls = count_trunk_calls(backbone)
+    last_calls = []
+    backbone.lite0._blocks[8].register_forward_hook(lambda module, args, out: last_calls.append(args[0].shape[0]))
+    a, b = torch.randint(0, 256, (2, 48, 64, 3), dtype=torch.uint8)
+    expected = backbone(normalize_images(torch.stack([a, b])))  # uncached
+    assert (prefix_calls, last_calls) == ([2], [2])
+    cache = backbone.cache_features()
+    for _ in range(2):
+        out = backbone.encode(torch.stack([a, b]))
+        torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-4)
+    assert prefix_calls == [2, 2] and last_calls == [2, 2, 2]  # blocks 0..7 once per image, blocks 8..10 every call
+    assert next(iter(cache.entries.values())).shape == (80, 3, 4)  # block 7's output, stride 16
+    out.square().mean().backward()
+    assert backbone.lite0._blocks[9]._project_conv.weight.grad.abs().sum() > 0  # the last stage learns
+    assert all(p.grad is None for p in backbone.lite0._blocks[7].parameters())
+    key = cache.key(a)
+    with torch.no_grad():
+        backbone.lite0._blocks[9]._project_conv.weight.add_(1.0)  # what a step changes
+    assert FeatureCache(backbone.trunk).key(a) == key  # the entries stay valid
 
 
 def test_lite0_config_is_checked():
@@ -282,9 +326,9 @@ def test_lite0_config_is_checked():
 
 
 def count_trunk_calls(backbone):
-    """A list that grows by the batch size of every call of the backbone's trunk."""
+    """A list that grows by the batch size of every image batch through the Lite0 trunk's stem."""
     calls = []
-    backbone.trunk.register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
+    backbone.lite0._conv_stem.register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
     return calls
 
 

@@ -1,6 +1,8 @@
 """Stage 2, VoxFormer-S and -T (§3.2, §3.4, Fig. 2): shapes, proposals, batching with padding,
 mask tokens, gradients, the benchmark-grid prediction and the paper's parameter count."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -106,6 +108,8 @@ def test_presets():
     assert (tiny.attention_core, small.attention_core, paper.attention_core) == ("reference", "fast", "fast")
     assert VoxFormerConfig.lite0().attention_core == VoxFormerConfig().attention_core == "fast"
     assert VoxFormerConfig.small(temporal=True).frame_offsets == OFFSETS_T
+    tuned, lite0 = VoxFormerConfig.lite0_finetune(temporal=True), VoxFormerConfig.lite0(temporal=True)
+    assert replace(tuned, backbone=lite0.backbone) == lite0 and (tuned.backbone.frozen_stages, lite0.backbone.frozen_stages) == (4, 5)
 
 
 @pytest.mark.parametrize(

@@ -114,8 +114,9 @@ class ImageBackboneConfig:
 
         Args:
             out_channels: d, the FPN's output channels.
-            frozen_stages: 5 (all of the trunk: cacheable, `FeatureCache`), or 4 to fine-tune
-                its last stage (blocks 8..10).
+            frozen_stages: 5 (all of the trunk), or 4 to fine-tune its last stage (blocks
+                8..10); either way training keeps the frozen stages' output per image
+                (`FeatureCache`).
         """
         return cls(architecture="efficientnet-lite0", out_channels=out_channels, frozen_stages=frozen_stages,
                    pretrained=IMAGENET)
@@ -232,8 +233,31 @@ class FrozenStages:
     whenever the model trains; with `freeze_norm` no BatchNorm weight or bias is trained.
     Mixed into an nn.Module that sets `frozen_stages` and `norm_eval`."""
 
+    STAGE_STRIDES: tuple[int, ...]  # total stride of the output of stage 0 (the stem), 1, 2, ...
+
     def frozen_modules(self) -> list[nn.Module]:
         raise NotImplementedError
+
+    def run_stages(self, x: torch.Tensor, first: int, stop: int) -> torch.Tensor:
+        """Stages first..stop-1 (0 the stem) on x, the output of stage first-1 (the
+        normalised images for first = 0)."""
+        raise NotImplementedError
+
+    @property
+    def cacheable(self) -> bool:
+        """The frozen stages reach stride 16: their output, a function of the image alone
+        (frozen modules stay in eval mode), is small enough to keep per image (`FeatureCache`)."""
+        return self.frozen_stages >= 0 and self.STAGE_STRIDES[self.frozen_stages] == STRIDE
+
+    def frozen_part(self, images: torch.Tensor) -> torch.Tensor:
+        """The frozen stages: normalised images (B, 3, H, W) -> their output (the images
+        themselves when nothing is frozen)."""
+        return self.run_stages(images, 0, self.frozen_stages + 1)
+
+    def trained_part(self, x: torch.Tensor) -> torch.Tensor:
+        """The stages after the frozen ones, on `frozen_part`'s output: trunk(images) =
+        trained_part(frozen_part(images)) (x itself when everything is frozen)."""
+        return self.run_stages(x, self.frozen_stages + 1, len(self.STAGE_STRIDES))
 
     def _freeze(self, freeze_norm: bool) -> None:
         """Turn off gradients of the frozen stages and, with `freeze_norm`, of every BatchNorm."""
@@ -273,6 +297,8 @@ class ResNet(FrozenStages, nn.Module):
 
     Freezing follows mmdet's ResNet (`FrozenStages`).
     """
+
+    STAGE_STRIDES = (4, 4, 8, 16)  # stem, layer1, layer2, layer3
 
     def __init__(self, config: ImageBackboneConfig):
         super().__init__()
@@ -335,25 +361,32 @@ class ResNet(FrozenStages, nn.Module):
         stages = [[self.conv1, self.bn1], [self.layer1], [self.layer2], [self.layer3]]
         return [module for stage in stages[: self.frozen_stages + 1] for module in stage]
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) normalised images -> layer3 features (B, out_channels, ceil(H/16), ceil(W/16)).
+    def run_stages(self, x: torch.Tensor, first: int, stop: int) -> torch.Tensor:
+        """Stages first..stop-1 of the stem, layer1, layer2 and layer3 (`FrozenStages`).
 
         In the shape comments w = base_width, e = block expansion (1 or 4) and sizes round up.
         """
-        # 1. Stem: 7x7 conv /2, BN, ReLU, max-pool /2.
-        x = self.maxpool(self.relu(self.bn1(self.conv1(images))))  # (B, w, H/4, W/4)
-        # 2. layer1 at stride 4.
-        x = self.layer1(x)  # (B, w·e, H/4, W/4)
-        # 3. layer2 at stride 8.
-        x = self.layer2(x)  # (B, 2w·e, H/8, W/8)
-        # 4. layer3 at stride 16.
-        return self.layer3(x)  # (B, 4w·e, H/16, W/16)
+        stages = (
+            lambda x: self.maxpool(self.relu(self.bn1(self.conv1(x)))),  # 0. stem, 7x7 conv /2, max-pool /2: (B, w, H/4, W/4)
+            self.layer1,  # 1. stride 4: (B, w·e, H/4, W/4)
+            self.layer2,  # 2. stride 8: (B, 2w·e, H/8, W/8)
+            self.layer3,  # 3. stride 16: (B, 4w·e, H/16, W/16)
+        )
+        for stage in stages[first:stop]:
+            x = stage(x)
+        return x
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) normalised images -> layer3 features (B, out_channels, ceil(H/16), ceil(W/16))."""
+        return self.run_stages(images, 0, len(self.STAGE_STRIDES))
 
 
 class Lite0Trunk(FrozenStages, EfficientNetLite0):
     """EfficientNet-Lite0 to stride 16 (`EfficientNetLite0(head=False)`) as VoxFormer's trunk:
     `forward` is `features`, (B, 3, H, W) -> (B, 112, ceil(H / 16), ceil(W / 16)), and stages
     freeze like ResNet's (stage 0 the stem, stage s the blocks of row s of LITE0_STAGES)."""
+
+    STAGE_STRIDES = (2, 2, 4, 8, 16, 16)  # the stem, then the rows of LITE0_STAGES to block 10
 
     def __init__(self, config: "ImageBackboneConfig"):
         super().__init__(head=False)
@@ -370,13 +403,27 @@ class Lite0Trunk(FrozenStages, EfficientNetLite0):
         self._freeze(config.freeze_norm)
         self.train()
 
-    def frozen_modules(self) -> list[nn.Module]:
-        """The stem (stage 0) and the blocks of stages 1..s for frozen_stages = s; empty for -1."""
+    def stage_modules(self) -> list[list[nn.Module]]:
+        """The modules of stage 0 (the stem) and of stages 1..5 (the blocks of each row)."""
         first = [0]
         for *_, repeats in LITE0_STAGES[:LITE0_TRUNK_STAGES]:
             first.append(first[-1] + repeats)  # first block of each stage: 0, 1, 3, 5, 8, (11)
-        stages = [[self._conv_stem, self._bn0]] + [list(self._blocks[a:b]) for a, b in zip(first, first[1:])]
-        return [module for stage in stages[: self.frozen_stages + 1] for module in stage]
+        return [[self._conv_stem, self._bn0]] + [list(self._blocks[a:b]) for a, b in zip(first, first[1:])]
+
+    def frozen_modules(self) -> list[nn.Module]:
+        """The stem (stage 0) and the blocks of stages 1..s for frozen_stages = s; empty for -1."""
+        return [module for stage in self.stage_modules()[: self.frozen_stages + 1] for module in stage]
+
+    def run_stages(self, x: torch.Tensor, first: int, stop: int) -> torch.Tensor:
+        """Stages first..stop-1 of the stem and the five rows (`FrozenStages`); `features`
+        runs all six."""
+        for s, modules in enumerate(self.stage_modules()[first:stop], start=first):
+            if s == 0:
+                x = self.relu6(self._bn0(self._conv_stem(x)))  # (B, 32, H/2, W/2)
+            else:
+                for block in modules:
+                    x = block(x)  # (B, channels of row s, H / STAGE_STRIDES[s], W / STAGE_STRIDES[s])
+        return x
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """`features`: (B, 3, H, W) normalised images -> (B, 112, ceil(H / 16), ceil(W / 16))."""
@@ -384,21 +431,25 @@ class Lite0Trunk(FrozenStages, EfficientNetLite0):
 
 
 class FeatureCache:
-    """The trunk's output for every image seen before, for a trunk that cannot change.
+    """The output of the trunk's frozen stages (`FrozenStages.frozen_part`) for every image
+    seen before: all of the trunk when it is frozen, or blocks 0..7 of Lite0 when its last
+    stage is fine-tuned.
 
-    Keyed by the image's bytes, its shape and a digest of the trunk's weights, so that an
-    image is encoded once per run however often it is drawn, and a cache cannot serve
-    features of other weights. Entries live in CPU memory as float32: 828 KiB per KITTI
-    crop (112 x 24 x 77), about 330 MiB for 400 training frames, five times that for
+    Keyed by the image's bytes, its shape and a digest of the frozen stages' weights, so
+    that an image goes through them once per run however often it is drawn, and a cache
+    cannot serve features of other weights. Entries live in CPU memory as float32: per KITTI
+    crop 828 KiB for the whole Lite0 trunk (112 x 24 x 77) or 578 KiB for blocks 0..7
+    (80 x 24 x 77), about 330 or 230 MiB for 400 training frames, five times that for
     VoxFormer-T's five images per frame.
     """
 
-    def __init__(self, trunk: nn.Module):
+    def __init__(self, trunk: FrozenStages):
         digest = hashlib.blake2b(digest_size=16)
-        for name, tensor in trunk.state_dict().items():
-            digest.update(name.encode())
-            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-        self.weights = digest.digest()  # the weights the entries were computed with
+        for i, module in enumerate(trunk.frozen_modules()):
+            for name, tensor in module.state_dict().items():
+                digest.update(f"{i}.{name}".encode())
+                digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        self.weights = digest.digest()  # the frozen weights the entries were computed with
         self.entries: dict[bytes, torch.Tensor] = {}
         self.hits = 0  # images served from the cache
         self.misses = 0  # images that went through the trunk
@@ -478,14 +529,15 @@ class ImageBackbone(nn.Module):
         return math.ceil(height / STRIDE), math.ceil(width / STRIDE)
 
     def cache_features(self) -> FeatureCache:
-        """Keep the trunk's output per image from now on (`encode`); only a frozen trunk can.
+        """Keep the output of the trunk's frozen stages per image from now on (`encode`); the
+        frozen stages must reach stride 16 (`FrozenStages.cacheable`).
 
         Raises:
-            ValueError: some trunk parameter trains or some BatchNorm updates its statistics.
+            ValueError: the frozen stages end before stride 16 (or nothing is frozen).
         """
-        if not self.trunk.fully_frozen:
-            raise ValueError("ImageBackbone.cache_features: the trunk trains (frozen_stages, freeze_norm, norm_eval), "
-                             "so its output changes with every step and cannot be cached")
+        if not self.trunk.cacheable:
+            raise ValueError(f"ImageBackbone.cache_features: frozen_stages={self.trunk.frozen_stages} ends before "
+                             "stride 16; earlier stages' outputs are too large to keep per image and cannot be cached")
         self.feature_cache = FeatureCache(self.trunk)
         return self.feature_cache
 
@@ -522,13 +574,14 @@ class ImageBackbone(nn.Module):
         Returns:
             Tensor of shape (N, d, ceil(H / 16), ceil(W / 16)), N the product of the leading
             sizes (B·T), as `forward` of the normalised images; with a cache, the trunk runs
-            only on the images it has not seen (the same features up to rounding).
+            only on the images it has not seen, its trained stages on all (the same
+            features up to rounding).
         """
         H, W = images.shape[-3:-1]
         cache = self.feature_cache
         if cache is None:
             return self(normalize_images(images).reshape(-1, 3, H, W))  # (N, d, Hf, Wf)
-        # 1. Trunk features: the cached ones, and the rest computed in one batch and kept.
+        # 1. Frozen stages' output: the cached one, and the rest computed in one batch and kept.
         images = images.reshape(-1, H, W, 3)  # (N, H, W, 3)
         keys = [cache.key(image) for image in images]
         first = {}  # key -> index of its first image, for the images not seen before
@@ -537,11 +590,13 @@ class ImageBackbone(nn.Module):
                 first.setdefault(key, i)
         if first:
             with torch.no_grad():
-                computed = self.trunk(normalize_images(images[list(first.values())]))  # (N_new, C3, Hf, Wf)
+                computed = self.trunk.frozen_part(normalize_images(images[list(first.values())]))  # (N_new, C, Hf, Wf)
             cache.entries.update(zip(first, computed.cpu()))
         cache.hits, cache.misses = cache.hits + len(keys) - len(first), cache.misses + len(first)
-        features = torch.stack([cache.entries[key] for key in keys]).to(images.device)  # (N, C3, Hf, Wf)
-        # 2. FPN: one level, C3 -> d channels.
+        frozen = torch.stack([cache.entries[key] for key in keys]).to(images.device)  # (N, C, Hf, Wf)
+        # 2. The trained stages (none when the trunk is frozen): C -> C3 channels.
+        features = self.trunk.trained_part(frozen)  # (N, C3, Hf, Wf)
+        # 3. FPN: one level, C3 -> d channels.
         return self.fpn(features)  # (N, d, Hf, Wf)
 
 

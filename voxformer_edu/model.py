@@ -161,6 +161,13 @@ class VoxFormerConfig:
         `small`, what a 2-hour CPU run of 2,000 steps affords (docs/research.md, the step costs)."""
         return replace(cls.small(temporal), backbone=ImageBackboneConfig.lite0(out_channels=32), n_cross=3)
 
+    @classmethod
+    def lite0_finetune(cls, temporal: bool = False) -> "VoxFormerConfig":
+        """`lite0` with the last stage of the trunk (blocks 8..10, 0.44 M parameters) trained,
+        its BatchNorm frozen: blocks 0..7 stay frozen and cached, so a step costs about what
+        `lite0`'s does (docs/research.md, the levers)."""
+        return replace(cls.lite0(temporal), backbone=ImageBackboneConfig.lite0(out_channels=32, frozen_stages=4))
+
 
 def check_config(config: VoxFormerConfig) -> None:
     """Consistency checks that would otherwise fail deep inside the forward pass."""
@@ -411,8 +418,9 @@ class VoxFormer(SemanticModel):
                 batch["m_out"].to(self.device, non_blocking=True))
 
     def prepare_training(self) -> None:
-        """A frozen image trunk encodes each image once per run (`backbone.FeatureCache`)."""
-        if self.backbone.trunk.fully_frozen:
+        """The image trunk's frozen stages encode each image once per run, when they reach
+        stride 16 (`backbone.FeatureCache`)."""
+        if self.backbone.trunk.cacheable:
             self.backbone.cache_features()
 
 
