@@ -43,7 +43,8 @@ trunk (`voxformer_edu.efficientnet`: ImageNet weights from a PyPI package, 112 c
 same 24 x 77 grid, 0.70 M parameters), frozen with its BatchNorm statistics, and the same FPN to
 d. A frozen trunk's output depends on the image alone, so training keeps it per image
 (`FeatureCache`, `ImageBackbone.cache_features`): each image goes through the trunk once per
-run, and a step runs only the FPN.
+run, and a step runs only the FPN. With its last stage fine-tuned (`frozen_stages=4`) the cache
+keeps the frozen blocks' output instead, and a step runs blocks 8..10 and the FPN.
 """
 
 from __future__ import annotations
