@@ -190,9 +190,11 @@ def test_pipeline_features_shapes_and_consistency(tiny):
         logits = tiny(images, camera, m_out)  # (1, 20, 128, 128, 16)
         # the logits are the model's output, x-major per voxel
         torch.testing.assert_close(out["logits"], logits[0].flatten(1).T)
-        # F^2D is the backbone's, and its trunk the FPN's input
-        torch.testing.assert_close(out["image"], probes.image_features(tiny, images[0])["image"])
-        torch.testing.assert_close(out["image"], tiny.backbone.fpn(out["trunk"]))
+        # F^2D is the backbone's, and its trunk the FPN's input: the convolutions run again in another
+        # call, whose float32 rounding may differ by a few 1e-5 with the buffers' alignment on some CPUs
+        conv = {"rtol": 1e-4, "atol": 1e-4}
+        torch.testing.assert_close(out["image"], probes.image_features(tiny, images[0])["image"], **conv)
+        torch.testing.assert_close(out["image"], tiny.backbone.fpn(out["trunk"]), **conv)
         # queries_in: the table rows plus the positional embedding; queries_out: the cross-attention layer on them
         x, pos = tiny.queries(proposals)  # (1, Np, d) each
         torch.testing.assert_close(out["queries_in"], (x + pos)[0])
