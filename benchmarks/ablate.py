@@ -37,7 +37,8 @@ The levers (`LEVERS`, run only when named, best with `--preset lite0` beside the
 measure on short runs what a longer training should spend its steps on: the paper's 8
 sampling points per head instead of 4; the paper's two self-attention layers instead of one;
 twice the width, d = 64 for the queries, the image features (the backbone's FPN output) and
-the voxels, the feed-forward layers 2 d wide; Lite0's last stage fine-tuned (no feature cache).
+the voxels, the feed-forward layers 2 d wide; Lite0's last stage fine-tuned (blocks 0-7 stay
+cached; the preset `lite0_finetune`).
 """
 
 from __future__ import annotations
