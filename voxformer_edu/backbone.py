@@ -236,8 +236,13 @@ class FrozenStages:
 
     STAGE_STRIDES: tuple[int, ...]  # total stride of the output of stage 0 (the stem), 1, 2, ...
 
-    def frozen_modules(self) -> list[nn.Module]:
+    def stage_modules(self) -> list[list[nn.Module]]:
+        """The modules with weights of stage 0 (the stem), 1, 2, ..."""
         raise NotImplementedError
+
+    def frozen_modules(self) -> list[nn.Module]:
+        """The modules of stages 0..s for frozen_stages = s; empty for -1."""
+        return [module for stage in self.stage_modules()[: self.frozen_stages + 1] for module in stage]
 
     def run_stages(self, x: torch.Tensor, first: int, stop: int) -> torch.Tensor:
         """Stages first..stop-1 (0 the stem) on x, the output of stage first-1 (the
@@ -357,10 +362,9 @@ class ResNet(FrozenStages, nn.Module):
                 if isinstance(module, (BasicBlock, Bottleneck)):
                     nn.init.zeros_(module.last_bn.weight)
 
-    def frozen_modules(self) -> list[nn.Module]:
-        """The stem (stage 0) and layer1..layer s for frozen_stages = s; empty for -1."""
-        stages = [[self.conv1, self.bn1], [self.layer1], [self.layer2], [self.layer3]]
-        return [module for stage in stages[: self.frozen_stages + 1] for module in stage]
+    def stage_modules(self) -> list[list[nn.Module]]:
+        """The stem (stage 0) and layer1, layer2, layer3."""
+        return [[self.conv1, self.bn1], [self.layer1], [self.layer2], [self.layer3]]
 
     def run_stages(self, x: torch.Tensor, first: int, stop: int) -> torch.Tensor:
         """Stages first..stop-1 of the stem, layer1, layer2 and layer3 (`FrozenStages`).
@@ -410,10 +414,6 @@ class Lite0Trunk(FrozenStages, EfficientNetLite0):
         for *_, repeats in LITE0_STAGES[:LITE0_TRUNK_STAGES]:
             first.append(first[-1] + repeats)  # first block of each stage: 0, 1, 3, 5, 8, (11)
         return [[self._conv_stem, self._bn0]] + [list(self._blocks[a:b]) for a, b in zip(first, first[1:])]
-
-    def frozen_modules(self) -> list[nn.Module]:
-        """The stem (stage 0) and the blocks of stages 1..s for frozen_stages = s; empty for -1."""
-        return [module for stage in self.stage_modules()[: self.frozen_stages + 1] for module in stage]
 
     def run_stages(self, x: torch.Tensor, first: int, stop: int) -> torch.Tensor:
         """Stages first..stop-1 of the stem and the five rows (`FrozenStages`); `features`
