@@ -47,6 +47,7 @@ MODELS = (("VoxFormer-S tiny", "voxformer_s_tiny"), ("VoxFormer-S small", "voxfo
           ("VoxFormer-S small, seed 1", "voxformer_s_small_seed1"), ("VoxFormer-S lite0", "voxformer_s_lite0"),
           ("VoxFormer-S lite0, seed 1", "voxformer_s_lite0_seed1"),
           ("VoxFormer-S lite0_finetune", "voxformer_s_lite0_finetune"),
+          ("VoxFormer-S lite0_finetune, seed 1", "voxformer_s_lite0_finetune_seed1"),
           ("LMSCNet*", "lmscnet_paper"))
 # VoxFormer-T is left out: the real frames have no earlier images (frames 0 and 5 of the sequence)
 OCCUPANCIES = ("M_in", "M_out")  # stage 1's input and output, scored as occupancies

@@ -40,9 +40,10 @@ CHECKPOINTS = {
     "voxformer_s_lite0": "checkpoints/voxformer_s_lite0/model.pt",
     "voxformer_s_lite0_seed1": "checkpoints/voxformer_s_lite0_seed1/model.pt",
     "voxformer_s_lite0_finetune": "checkpoints/voxformer_s_lite0_finetune/model.pt",
+    "voxformer_s_lite0_finetune_seed1": "checkpoints/voxformer_s_lite0_finetune_seed1/model.pt",
 }
 VOXFORMERS = ("voxformer_s", "voxformer_s_small", "voxformer_s_small_seed1", "voxformer_t_small", "voxformer_s_lite0",
-              "voxformer_s_lite0_seed1", "voxformer_s_lite0_finetune")
+              "voxformer_s_lite0_seed1", "voxformer_s_lite0_finetune", "voxformer_s_lite0_finetune_seed1")
 NAMES = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at 1:2 (no semantics)",
          "m_out": "stage 1 M_out (1:2, no semantics)",
          "m_out_full": "stage 1 M_out upsampled to 1:1 (no semantics)",
@@ -53,12 +54,14 @@ NAMES = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at
          "voxformer_t_small": "VoxFormer-T small (0.4 m queries, 5 images), seed 0",
          "voxformer_s_lite0": "VoxFormer-S lite0 (ImageNet Lite0 trunk, 3 cross-attention layers), seed 0",
          "voxformer_s_lite0_seed1": "VoxFormer-S lite0, seed 1",
-         "voxformer_s_lite0_finetune": "VoxFormer-S lite0_finetune (lite0, Lite0's last stage fine-tuned), seed 0"}
+         "voxformer_s_lite0_finetune": "VoxFormer-S lite0_finetune (lite0, Lite0's last stage fine-tuned), seed 0",
+         "voxformer_s_lite0_finetune_seed1": "VoxFormer-S lite0_finetune, seed 1"}
 # the per-class table's columns
 SHORT = {"lmscnet": "LMSCNet*", "voxformer_s": "VoxFormer-S tiny", "voxformer_s_small": "VoxFormer-S small (seed 0)",
          "voxformer_s_small_seed1": "VoxFormer-S small (seed 1)", "voxformer_t_small": "VoxFormer-T small",
          "voxformer_s_lite0": "VoxFormer-S lite0 (seed 0)", "voxformer_s_lite0_seed1": "VoxFormer-S lite0 (seed 1)",
-         "voxformer_s_lite0_finetune": "VoxFormer-S lite0_finetune (seed 0)"}
+         "voxformer_s_lite0_finetune": "VoxFormer-S lite0_finetune (seed 0)",
+         "voxformer_s_lite0_finetune_seed1": "VoxFormer-S lite0_finetune (seed 1)"}
 VALIDATION = {"seed": 2, "sequences": ["08", "09"], "frames": 50, "temporal": True}  # `voxformer-edu synth` arguments
 
 

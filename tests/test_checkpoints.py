@@ -46,7 +46,8 @@ def test_committed_checkpoints_load_with_weights_only():
     assert kinds == {"stage1": "occupancy", "lmscnet": "lmscnet", "voxformer_s": "voxformer-s",
                      "voxformer_s_small": "voxformer-s", "voxformer_s_small_seed1": "voxformer-s",
                      "voxformer_t_small": "voxformer-t", "voxformer_s_lite0": "voxformer-s",
-                     "voxformer_s_lite0_seed1": "voxformer-s", "voxformer_s_lite0_finetune": "voxformer-s"}
+                     "voxformer_s_lite0_seed1": "voxformer-s", "voxformer_s_lite0_finetune": "voxformer-s",
+                     "voxformer_s_lite0_finetune_seed1": "voxformer-s"}
 
 
 def test_validation_numbers_reproduce(validation_root):
