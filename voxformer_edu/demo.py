@@ -31,9 +31,9 @@ from voxformer_edu.data import SemanticKittiSSC  # noqa: E402
 
 __all__ = ["run", "run_real", "attention_queries", "write_figures", "rerun_command"]
 
-# the committed models (`resources`); stage 2 is the best committed VoxFormer-S: the `lite0` preset (ImageNet
-# features, the paper's 0.4 m query grid), seed 0
-STAGE1, STAGE2, LMSCNET = "stage1_tiny", "voxformer_s_lite0", "lmscnet_paper"
+# the committed models (`resources`); stage 2 is the best committed VoxFormer-S: the `lite0_finetune` preset
+# (ImageNet features with Lite0's last stage fine-tuned, the paper's 0.4 m query grid), seed 0
+STAGE1, STAGE2, LMSCNET = "stage1_tiny", "voxformer_s_lite0_finetune", "lmscnet_paper"
 N_ATTENTION_QUERIES = 6  # queries whose cross-attention samples are recorded
 
 QUERY_COLORS = np.array([(228, 26, 28), (55, 126, 184), (77, 175, 74), (152, 78, 163), (255, 127, 0), (166, 86, 40)],
@@ -64,7 +64,7 @@ def run(sample_root=None, out_dir="outputs", sequence: str = "00", stage1_checkp
     (completion scores of M_in at 1:1 and M_out at 1:2; the benchmark's scores, mIoU
     included, of stage 2's prediction at 1:1), and with `real` also "real": `run_real`'s
     partial-truth scores of the bundled real KITTI frame. The sample and the checkpoints
-    default to the bundled ones (`resources`: the sample, the committed stage 1 and VoxFormer-S lite0).
+    default to the bundled ones (`resources`: the sample, the committed stage 1 and VoxFormer-S lite0_finetune).
 
     Raises:
         FileNotFoundError / KittiFormatError / ValueError: the sample or a checkpoint is
