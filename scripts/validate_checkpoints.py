@@ -42,8 +42,7 @@ CHECKPOINTS = {
     "voxformer_s_lite0_finetune": "checkpoints/voxformer_s_lite0_finetune/model.pt",
     "voxformer_s_lite0_finetune_seed1": "checkpoints/voxformer_s_lite0_finetune_seed1/model.pt",
 }
-VOXFORMERS = ("voxformer_s", "voxformer_s_small", "voxformer_s_small_seed1", "voxformer_t_small", "voxformer_s_lite0",
-              "voxformer_s_lite0_seed1", "voxformer_s_lite0_finetune", "voxformer_s_lite0_finetune_seed1")
+VOXFORMERS = tuple(name for name in CHECKPOINTS if name.startswith("voxformer"))  # scored with stage 1's M_out
 NAMES = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at 1:2 (no semantics)",
          "m_out": "stage 1 M_out (1:2, no semantics)",
          "m_out_full": "stage 1 M_out upsampled to 1:1 (no semantics)",
