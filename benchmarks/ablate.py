@@ -26,11 +26,15 @@ already records, made with the same sequences, steps, preset and attention core,
 back into RUNS and kept (`restore`): a table fills in over sittings that keep only that file.
 Two invocations with disjoint seeds or variants run side by side.
 
-The variants (`VARIANTS`): the reference VoxFormer-S small; without depth correction (raw-depth
-M_in pooled to 0.4 m as the proposals); random proposals (as many voxels as M_out proposes,
-drawn uniformly) and dense queries (all 262,144 voxels); without cross-attention; without
-self-attention; VoxFormer-T small (needs full sequences: the earlier frames' images);
-LMSCNet* at paper size; and raw-depth M_in itself (no training, no semantics).
+The variants (`VARIANTS`): the reference VoxFormer-S (preset small, or `--preset`); without
+depth correction (raw-depth M_in pooled to 0.4 m as the proposals); random proposals (as many
+voxels as M_out proposes, drawn uniformly) and dense queries (all 262,144 voxels); without
+cross-attention; without self-attention; VoxFormer-T (needs the earlier frames' images: full
+sequences, or `synth --labelled-only --temporal`); LMSCNet* at paper size; and raw-depth M_in
+itself (no training, no semantics). results/ablations.json holds them on the committed recipe
+(`--preset lite0_finetune --attention-core compiled --steps 600`), and
+results/ablations_scratch_backbone.json on the earlier reference (preset small, its image trunk
+trained from scratch, 400 steps).
 
 The levers (`LEVERS`, run only when named, best with `--preset lite0` beside the reference
 `voxformer_s` at the same preset): stage 2 closer to the paper's, one change at a time, to
@@ -80,7 +84,7 @@ class Variant:
 
 
 VARIANTS = {
-    "voxformer_s": Variant("VoxFormer-S small: 0.4 m queries proposed by stage 1's M_out (the reference row)"),
+    "voxformer_s": Variant("VoxFormer-S at the run's preset: 0.4 m queries proposed by stage 1's M_out (the reference row)"),
     "m_in_proposals": Variant("without depth correction: raw-depth M_in pooled to 0.4 m proposes the queries",
                               proposals="m_in"),
     "random_proposals": Variant("random queries: as many voxels as M_out proposes, drawn uniformly",
@@ -89,7 +93,7 @@ VARIANTS = {
                              options={"proposals": "dense"}),
     "no_cross_attention": Variant("without cross-attention: the queries never see the image", options={"n_cross": 0}),
     "no_self_attention": Variant("without self-attention: no voxel-to-voxel attention", options={"n_self": 0}),
-    "voxformer_t": Variant("VoxFormer-T small: the current and 4 earlier images (offsets -12, -9, -6, -3)",
+    "voxformer_t": Variant("VoxFormer-T at the run's preset: the current and 4 earlier images (offsets -12, -9, -6, -3)",
                            model="voxformer-t"),
     "lmscnet": Variant("LMSCNet*: stage 1's network at paper size with a 20-class head, on M_in alone",
                        model="lmscnet", preset="paper"),

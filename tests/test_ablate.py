@@ -187,11 +187,13 @@ def expected_claims(payload) -> dict:
 
 
 def stated_claims(notebook: Path) -> dict:
-    """The verdicts that notebook 08's closing text states: lines `- **CLAIM:** VERDICT...`."""
+    """The verdicts that notebook 08's closing text states, {claim: (pretrained, from scratch)}: lines
+    `- **CLAIM:** pretrained: VERDICT; from scratch: VERDICT...`."""
     cells = json.loads(notebook.read_text())["cells"]
     text = "".join(cells[-1]["source"]) if cells[-1]["cell_type"] == "markdown" else ""
-    pattern = re.compile(r"^- \*\*(.+?):\*\* (" + "|".join(VERDICTS) + r")\b", re.M)
-    return {claim.replace("\\*", "*"): verdict for claim, verdict in pattern.findall(text)}  # Markdown's \\* is a *
+    verdict = "(" + "|".join(VERDICTS) + ")"
+    pattern = re.compile(r"^- \*\*(.+?):\*\* pretrained: " + verdict + "; from scratch: " + verdict + r"\b", re.M)
+    return {claim.replace("\\*", "*"): (p, s) for claim, p, s in pattern.findall(text)}  # Markdown's \\* is a *
 
 
 # Rows of the paper read off its Tables 4 and 8 (IoU, mIoU in %, training memory in GB), typed here apart from the
@@ -208,13 +210,45 @@ PAPER_ROWS_BY_HAND = [
 
 
 def test_the_committed_results_and_notebook_08_agree():
-    payload = json.loads((ROOT / "results" / "ablations.json").read_text())
+    """Both references' files: the schema, the paper's rows, the image trunk each says it ran, and notebook 08's
+    verdicts for both."""
     ablate = _ablate()
-    check_schema(payload, ablate)
-    for table, row, expected in PAPER_ROWS_BY_HAND:  # the paper's rows as the file and the script carry them
-        assert payload["paper"][table][row] == ablate.PAPER[table][row] == expected, (table, row)
+    payloads = {ref: json.loads((ROOT / "results" / name).read_text())
+                for ref, name in (("pretrained", "ablations.json"), ("scratch", "ablations_scratch_backbone.json"))}
+    for payload in payloads.values():
+        check_schema(payload, ablate)
+        for table, row, expected in PAPER_ROWS_BY_HAND:  # the paper's rows as the file and the script carry them
+            assert payload["paper"][table][row] == ablate.PAPER[table][row] == expected, (table, row)
+    for name, variant in payloads["pretrained"]["variants"].items():  # the committed recipe, every trained run
+        for run in variant["runs"] if variant["model"] == "voxformer-s" else []:
+            assert (run["preset"], run["steps"], run["backbone"], run["pretrained"], run["frozen"]) == (
+                "lite0_finetune", 600, "efficientnet-lite0", True, False), name
+    for name, variant in payloads["scratch"]["variants"].items():
+        for run in variant["runs"] if variant["model"] == "voxformer-s" else []:
+            assert (run["preset"], run["steps"], "backbone" in run) == ("small", 400, False), name  # before the records
     # every stated verdict is what the numbers give, and every claim is stated
-    assert stated_claims(ROOT / "notebooks" / "08_paper_claims.ipynb") == expected_claims(payload)
+    expected = {ref: expected_claims(payload) for ref, payload in payloads.items()}
+    assert stated_claims(ROOT / "notebooks" / "08_paper_claims.ipynb") == {
+        claim: (expected["pretrained"][claim], expected["scratch"][claim]) for claim in expected["pretrained"]}
+
+
+def test_the_readme_table_is_both_files():
+    """The README's ablation table: per variant its IoU / mIoU at 51.2 m in %, means over the seeds, from scratch
+    (results/ablations_scratch_backbone.json) and pretrained (results/ablations.json), "not run yet" where missing."""
+    readme = (ROOT / "README.md").read_text()
+
+    def cell(payload, name):
+        if name not in payload["variants"]:
+            return "not run yet"
+        runs = payload["variants"][name]["runs"]
+        iou, miou = (_mean([run["ranges"]["51.2"][k] or 0 for run in runs]) for k in ("iou", "miou"))
+        return f"{100 * iou:.2f} / " + ("–" if payload["variants"][name]["model"] is None else f"{100 * miou:.2f}")
+
+    payloads = [json.loads((ROOT / "results" / name).read_text())
+                for name in ("ablations_scratch_backbone.json", "ablations.json")]
+    for name in _ablate().VARIANTS:
+        cells = r" \| ".join(re.escape(cell(payload, name)) for payload in payloads)
+        assert re.search(r"^\| [^|]+ \| " + cells + r" \|", readme, re.M), (name, cells)
 
 
 def test_claims_are_decided_from_every_seed():
