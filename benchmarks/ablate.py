@@ -84,7 +84,8 @@ class Variant:
 
 
 VARIANTS = {
-    "voxformer_s": Variant("VoxFormer-S at the run's preset: 0.4 m queries proposed by stage 1's M_out (the reference row)"),
+    "voxformer_s": Variant("VoxFormer-S at the run's preset: 0.4 m queries proposed by stage 1's M_out "
+                           "(the reference row)"),
     "m_in_proposals": Variant("without depth correction: raw-depth M_in pooled to 0.4 m proposes the queries",
                               proposals="m_in"),
     "random_proposals": Variant("random queries: as many voxels as M_out proposes, drawn uniformly",
@@ -93,8 +94,8 @@ VARIANTS = {
                              options={"proposals": "dense"}),
     "no_cross_attention": Variant("without cross-attention: the queries never see the image", options={"n_cross": 0}),
     "no_self_attention": Variant("without self-attention: no voxel-to-voxel attention", options={"n_self": 0}),
-    "voxformer_t": Variant("VoxFormer-T at the run's preset: the current and 4 earlier images (offsets -12, -9, -6, -3)",
-                           model="voxformer-t"),
+    "voxformer_t": Variant("VoxFormer-T at the run's preset: the current and 4 earlier images "
+                           "(offsets -12, -9, -6, -3)", model="voxformer-t"),
     "lmscnet": Variant("LMSCNet*: stage 1's network at paper size with a 20-class head, on M_in alone",
                        model="lmscnet", preset="paper"),
     "m_in": Variant("raw depth M_in on the benchmark grid (not trained, no semantics)", model=None),

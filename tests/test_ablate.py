@@ -219,8 +219,8 @@ def test_the_committed_results_and_notebook_08_agree():
         check_schema(payload, ablate)
         for table, row, expected in PAPER_ROWS_BY_HAND:  # the paper's rows as the file and the script carry them
             assert payload["paper"][table][row] == ablate.PAPER[table][row] == expected, (table, row)
-    for name, variant in payloads["pretrained"]["variants"].items():  # the committed recipe, every trained run
-        for run in variant["runs"] if variant["model"] == "voxformer-s" else []:
+    for name, variant in payloads["pretrained"]["variants"].items():  # the committed recipe, every VoxFormer run
+        for run in variant["runs"] if variant["model"] in ("voxformer-s", "voxformer-t") else []:
             assert (run["preset"], run["steps"], run["backbone"], run["pretrained"], run["frozen"]) == (
                 "lite0_finetune", 600, "efficientnet-lite0", True, False), name
     for name, variant in payloads["scratch"]["variants"].items():
