@@ -1,6 +1,6 @@
 """Score the committed checkpoints on the validation sequences; write the results to
-checkpoints/validation.json and print the README's tables. The file also holds the scores on
-sequence 08 alone, which tests/test_checkpoints.py regenerates and reproduces.
+checkpoints/validation.json (which tests/test_checkpoints.py reproduces) and print the
+README's tables.
 
 The validation sequences are generated, not committed (about 4 s a labelled frame)::
 
@@ -62,8 +62,6 @@ SHORT = {"lmscnet": "LMSCNet*", "voxformer_s": "VoxFormer-S tiny", "voxformer_s_
          "voxformer_s_lite0_finetune": "VoxFormer-S lite0_finetune (seed 0)",
          "voxformer_s_lite0_finetune_seed1": "VoxFormer-S lite0_finetune (seed 1)"}
 VALIDATION = {"seed": 2, "sequences": ["08", "09"], "frames": 50, "temporal": True}  # `voxformer-edu synth` arguments
-# What tests/test_checkpoints.py regenerates and scores again: sequence 08 alone, half the work of both.
-REPRODUCTION = {"sequences": ["08"]}
 
 
 def validate(dataset, sequences) -> dict:
@@ -126,8 +124,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     results = validate(args.dataset, VALIDATION["sequences"])
-    reproduction = {**REPRODUCTION, "results": validate(args.dataset, REPRODUCTION["sequences"])}
-    payload = {"validation": VALIDATION, "checkpoints": CHECKPOINTS, "results": results, "reproduction": reproduction}
+    payload = {"validation": VALIDATION, "checkpoints": CHECKPOINTS, "results": results}
     Path(args.out).write_text(json.dumps(payload, indent=1) + "\n")
     print(tables(results))
     print(f"wrote {args.out}")

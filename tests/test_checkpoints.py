@@ -1,6 +1,5 @@
-"""The committed checkpoints reproduce their validation numbers (checkpoints/validation.json) on
-validation sequence 08, regenerated here from its seed: the file's "reproduction" block, scored by
-the same script as the README's tables (08 and 09 pooled)."""
+"""The committed checkpoints reproduce their validation numbers (checkpoints/validation.json,
+the README's tables) on the validation sequences regenerated here from their seed."""
 
 import importlib.util
 import json
@@ -26,14 +25,13 @@ def _script():
 
 @pytest.fixture(scope="module")
 def validation_root(tmp_path_factory):
-    """The reproduced validation sequences, labelled frames only (all that stage 1 and VoxFormer-S
-    read), with camera 2's earlier images that VoxFormer-T reads."""
-    spec, sequences = COMMITTED["validation"], COMMITTED["reproduction"]["sequences"]
-    assert set(sequences) <= set(spec["sequences"])  # each sequence is drawn from (seed, its number) alone
-    first = int(sequences[0])
-    assert [f"{first + i:02d}" for i in range(len(sequences))] == sequences
+    """The validation sequences, labelled frames only (all that stage 1 and VoxFormer-S read),
+    with camera 2's earlier images that VoxFormer-T reads."""
+    spec = COMMITTED["validation"]
+    first = int(spec["sequences"][0])
+    assert [f"{first + i:02d}" for i in range(len(spec["sequences"]))] == spec["sequences"]
     root = tmp_path_factory.mktemp("validation")
-    synth.generate(root, len(sequences), spec["frames"], spec["seed"], first_sequence=first,
+    synth.generate(root, len(spec["sequences"]), spec["frames"], spec["seed"], first_sequence=first,
                    progress=False, stereo=True, labelled_only=True,
                    temporal_offsets=OFFSETS_T[1:] if spec.get("temporal") else ())
     return root
@@ -54,10 +52,8 @@ def test_committed_checkpoints_load_with_weights_only():
 
 def test_validation_numbers_reproduce(validation_root):
     torch.set_num_threads(1)
-    reproduction = COMMITTED["reproduction"]
-    results = _script().validate(validation_root, reproduction["sequences"])
-    assert set(reproduction["results"]) == set(COMMITTED["results"])  # every row of the tables
-    for model, committed in reproduction["results"].items():
+    results = _script().validate(validation_root, COMMITTED["validation"]["sequences"])
+    for model, committed in COMMITTED["results"].items():
         for r, scores in committed["ranges"].items():
             got = results[model]["ranges"][r]
             assert got["n_voxels"] == scores["n_voxels"], (model, r)  # the same evaluated voxels
