@@ -1,5 +1,5 @@
 """Score the committed checkpoints on the validation sequences; write the results to
-checkpoints/validation.json (which tests/test_checkpoints.py reproduces) and print the
+checkpoints/validation.json (which tests/test_checkpoints*.py reproduce) and print the
 README's tables.
 
 The validation sequences are generated, not committed (about 4 s a labelled frame)::
@@ -30,54 +30,59 @@ from voxformer_edu.model import upsample_to_benchmark
 from voxformer_edu.occupancy import predict_occupancy
 
 ROOT = Path(__file__).resolve().parent.parent
-CHECKPOINTS = {
-    "stage1": "checkpoints/stage1_tiny/model.pt",
-    "lmscnet": "checkpoints/lmscnet_paper/model.pt",
-    "voxformer_s": "checkpoints/voxformer_s_tiny/model.pt",
-    "voxformer_s_small": "checkpoints/voxformer_s_small/model.pt",
-    "voxformer_s_small_seed1": "checkpoints/voxformer_s_small_seed1/model.pt",
-    "voxformer_t_small": "checkpoints/voxformer_t_small/model.pt",
-    "voxformer_s_lite0": "checkpoints/voxformer_s_lite0/model.pt",
-    "voxformer_s_lite0_seed1": "checkpoints/voxformer_s_lite0_seed1/model.pt",
-    "voxformer_s_lite0_finetune": "checkpoints/voxformer_s_lite0_finetune/model.pt",
-    "voxformer_s_lite0_finetune_seed1": "checkpoints/voxformer_s_lite0_finetune_seed1/model.pt",
+# every committed semantic model: name -> (checkpoint, its row of the tables, its column of the per-class table)
+MODELS = {
+    "lmscnet": ("checkpoints/lmscnet_paper/model.pt", "LMSCNet* (Θ_occ + 20-class head on M_in)", "LMSCNet*"),
+    "voxformer_s": ("checkpoints/voxformer_s_tiny/model.pt", "VoxFormer-S tiny (0.8 m queries)", "VoxFormer-S tiny"),
+    "voxformer_s_small": ("checkpoints/voxformer_s_small/model.pt", "VoxFormer-S small (0.4 m queries), seed 0",
+                          "VoxFormer-S small (seed 0)"),
+    "voxformer_s_small_seed1": ("checkpoints/voxformer_s_small_seed1/model.pt", "VoxFormer-S small, seed 1",
+                                "VoxFormer-S small (seed 1)"),
+    "voxformer_t_small": ("checkpoints/voxformer_t_small/model.pt",
+                          "VoxFormer-T small (0.4 m queries, 5 images), seed 0", "VoxFormer-T small"),
+    "voxformer_s_lite0": ("checkpoints/voxformer_s_lite0/model.pt",
+                          "VoxFormer-S lite0 (ImageNet Lite0 trunk, 3 cross-attention layers), seed 0",
+                          "VoxFormer-S lite0 (seed 0)"),
+    "voxformer_s_lite0_seed1": ("checkpoints/voxformer_s_lite0_seed1/model.pt", "VoxFormer-S lite0, seed 1",
+                                "VoxFormer-S lite0 (seed 1)"),
+    "voxformer_s_lite0_finetune": ("checkpoints/voxformer_s_lite0_finetune/model.pt",
+                                   "VoxFormer-S lite0_finetune (lite0, Lite0's last stage fine-tuned), seed 0",
+                                   "VoxFormer-S lite0_finetune (seed 0)"),
+    "voxformer_s_lite0_finetune_seed1": ("checkpoints/voxformer_s_lite0_finetune_seed1/model.pt",
+                                         "VoxFormer-S lite0_finetune, seed 1", "VoxFormer-S lite0_finetune (seed 1)"),
 }
-VOXFORMERS = tuple(name for name in CHECKPOINTS if name.startswith("voxformer"))  # scored with stage 1's M_out
-NAMES = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at 1:2 (no semantics)",
-         "m_out": "stage 1 M_out (1:2, no semantics)",
-         "m_out_full": "stage 1 M_out upsampled to 1:1 (no semantics)",
-         "m_out_query_grid": "M_out pooled to the tiny VoxFormer-S's 0.8 m queries, on 1:1",
-         "lmscnet": "LMSCNet* (Θ_occ + 20-class head on M_in)", "voxformer_s": "VoxFormer-S tiny (0.8 m queries)",
-         "voxformer_s_small": "VoxFormer-S small (0.4 m queries), seed 0",
-         "voxformer_s_small_seed1": "VoxFormer-S small, seed 1",
-         "voxformer_t_small": "VoxFormer-T small (0.4 m queries, 5 images), seed 0",
-         "voxformer_s_lite0": "VoxFormer-S lite0 (ImageNet Lite0 trunk, 3 cross-attention layers), seed 0",
-         "voxformer_s_lite0_seed1": "VoxFormer-S lite0, seed 1",
-         "voxformer_s_lite0_finetune": "VoxFormer-S lite0_finetune (lite0, Lite0's last stage fine-tuned), seed 0",
-         "voxformer_s_lite0_finetune_seed1": "VoxFormer-S lite0_finetune, seed 1"}
-# the per-class table's columns
-SHORT = {"lmscnet": "LMSCNet*", "voxformer_s": "VoxFormer-S tiny", "voxformer_s_small": "VoxFormer-S small (seed 0)",
-         "voxformer_s_small_seed1": "VoxFormer-S small (seed 1)", "voxformer_t_small": "VoxFormer-T small",
-         "voxformer_s_lite0": "VoxFormer-S lite0 (seed 0)", "voxformer_s_lite0_seed1": "VoxFormer-S lite0 (seed 1)",
-         "voxformer_s_lite0_finetune": "VoxFormer-S lite0_finetune (seed 0)",
-         "voxformer_s_lite0_finetune_seed1": "VoxFormer-S lite0_finetune (seed 1)"}
+CHECKPOINTS = {"stage1": "checkpoints/stage1_tiny/model.pt", **{name: m[0] for name, m in MODELS.items()}}
+VOXFORMERS = tuple(name for name in MODELS if name.startswith("voxformer"))  # scored with stage 1's M_out
+STAGE1_ROWS = {"m_in": "raw depth M_in (no semantics)", "m_in_1_2": "raw depth M_in at 1:2 (no semantics)",
+               "m_out": "stage 1 M_out (1:2, no semantics)",
+               "m_out_full": "stage 1 M_out upsampled to 1:1 (no semantics)",
+               "m_out_query_grid": "M_out pooled to the tiny VoxFormer-S's 0.8 m queries, on 1:1"}
+NAMES = {**STAGE1_ROWS, **{name: m[1] for name, m in MODELS.items()}}  # the tables' rows
 VALIDATION = {"seed": 2, "sequences": ["08", "09"], "frames": 50, "temporal": True}  # `voxformer-edu synth` arguments
 
 
-def validate(dataset, sequences) -> dict:
-    """`metrics.results_to_json` dicts on the sequences: "m_in" (256 x 256 x 32), "m_in_1_2" and
-    "m_out" (stage 1's grid, 128 x 128 x 16), "m_out_full" and "m_out_query_grid" (256 x 256 x
-    32, see `m_out_on_benchmark_grid`), "lmscnet" and the VoxFormer-S models of `VOXFORMERS`."""
-    stage1 = pipeline.load_model(ROOT / CHECKPOINTS["stage1"], kind="occupancy")
-    frames = data.Stage1Frames(dataset, sequences, progress=False, full_target=True)
-    occupancy = evaluation.evaluate_stage1(stage1, frames)
-    results = {"m_in": occupancy["m_in_full"], "m_in_1_2": occupancy["m_in"], "m_out": occupancy["m_out"]}
-    query_grid = pipeline.load_model(ROOT / CHECKPOINTS["voxformer_s"], kind="voxformer-s").config.query_grid
-    results["m_out_full"], results["m_out_query_grid"] = m_out_on_benchmark_grid(stage1, frames, query_grid)
-    results["lmscnet"] = evaluation.evaluate_checkpoint(ROOT / CHECKPOINTS["lmscnet"], dataset, sequences, device="cpu")
-    for name in VOXFORMERS:
+def validate(dataset, sequences, models=("stage1", *MODELS)) -> dict:
+    """`metrics.results_to_json` dicts on the sequences, one per row of `models`' scores.
+
+    "stage1" gives the rows of `STAGE1_ROWS`: "m_in" (256 x 256 x 32), "m_in_1_2" and "m_out"
+    (stage 1's grid, 128 x 128 x 16), "m_out_full" and "m_out_query_grid" (256 x 256 x 32, see
+    `m_out_on_benchmark_grid`); a name of `MODELS` gives that model's row (a VoxFormer scored on
+    stage 1's M_out)."""
+    unknown = sorted(set(models) - set(CHECKPOINTS))
+    if unknown:
+        raise ValueError(f"validate: no committed model {unknown}; models are {sorted(CHECKPOINTS)}")
+    results = {}
+    if "stage1" in models:
+        stage1 = pipeline.load_model(ROOT / CHECKPOINTS["stage1"], kind="occupancy")
+        frames = data.Stage1Frames(dataset, sequences, progress=False, full_target=True)
+        occupancy = evaluation.evaluate_stage1(stage1, frames)
+        results.update(m_in=occupancy["m_in_full"], m_in_1_2=occupancy["m_in"], m_out=occupancy["m_out"])
+        query_grid = pipeline.load_model(ROOT / CHECKPOINTS["voxformer_s"], kind="voxformer-s").config.query_grid
+        results["m_out_full"], results["m_out_query_grid"] = m_out_on_benchmark_grid(stage1, frames, query_grid)
+    for name in (n for n in MODELS if n in models):
+        stage1_checkpoint = ROOT / CHECKPOINTS["stage1"] if name in VOXFORMERS else None  # LMSCNet* reads M_in
         results[name] = evaluation.evaluate_checkpoint(ROOT / CHECKPOINTS[name], dataset, sequences,
-                                                       stage1_checkpoint=ROOT / CHECKPOINTS["stage1"], device="cpu")
+                                                       stage1_checkpoint=stage1_checkpoint, device="cpu")
     return {name: metrics.results_to_json(r) for name, r in results.items()}
 
 
@@ -108,10 +113,10 @@ def tables(results: dict) -> str:
         paper = metrics.PAPER_TABLE1[method]
         lines.append(f"| paper: {method} (SemanticKITTI val) | " + " | ".join(f"{paper[float(r)]['iou']:.2f}" for r in ranges)
                      + " | " + " | ".join(f"{paper[float(r)]['miou']:.2f}" for r in ranges) + " |")
-    columns = [SHORT[k] for k in ("lmscnet", *VOXFORMERS)] + ["paper LMSCNet*", "paper VoxFormer-S", "paper VoxFormer-T"]
+    columns = [MODELS[k][2] for k in MODELS] + ["paper LMSCNet*", "paper VoxFormer-S", "paper VoxFormer-T"]
     lines += ["", "| class (51.2 m) | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
     for c in range(1, len(CLASS_NAMES)):
-        ours = [100 * results[k]["ranges"]["51.2"]["iou_per_class"][c] for k in ("lmscnet", *VOXFORMERS)]
+        ours = [100 * results[k]["ranges"]["51.2"]["iou_per_class"][c] for k in MODELS]
         paper = [metrics.PAPER_TABLE1[m][51.2]["iou_per_class"][c - 1] for m in ("LMSCNet*", "VoxFormer-S", "VoxFormer-T")]
         lines.append(f"| {CLASS_NAMES[c]} | " + " | ".join(f"{v:.2f}" for v in ours + paper) + " |")
     return "\n".join(lines)

@@ -6,13 +6,15 @@ One loop over the points of every (sample, head) reads the 2^dims cells around e
 directly; the backward pass works one (sample, head) block per thread, so it is deterministic
 at any thread count. torch builds the kernel on first use with its C++ extension tools (a C++
 compiler and ninja; about a minute, cached in ~/.cache/torch_extensions, or
-$TORCH_EXTENSIONS_DIR). Where it cannot be built, a warning says why, once, and the fast path
-(`ops.fast`) runs instead; so do tensors the kernel does not take (not on the CPU, or not all
-float32 or all float64).
+$TORCH_EXTENSIONS_DIR, under a name holding the source's hash: checkouts of different sources
+keep their own builds and never rebuild each other's). Where it cannot be built, a warning says
+why, once, and the fast path (`ops.fast`) runs instead; so do tensors the kernel does not take
+(not on the CPU, or not all float32 or all float64).
 """
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from pathlib import Path
 
@@ -35,8 +37,8 @@ def compiled_kernel():
         try:
             from torch.utils import cpp_extension
 
-            _BUILT["module"] = cpp_extension.load("voxformer_edu_deformable_core", [str(SOURCE)],
-                                                  extra_cflags=["-O3"], verbose=False)
+            name = f"voxformer_edu_deformable_core_{hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:12]}"
+            _BUILT["module"] = cpp_extension.load(name, [str(SOURCE)], extra_cflags=["-O3"], verbose=False)
         except Exception as exc:  # no compiler, no ninja, a failed build: the fast path runs
             _BUILT["module"] = None
             reason = str(exc).strip().splitlines()[-1][:200] if str(exc).strip() else ""
