@@ -102,7 +102,7 @@ def validation_root(tmp_path_factory) -> Path:
     its lock, so two workers generate two sequences at once."""
     spec = json.loads((ROOT / "checkpoints" / "validation.json").read_text())["validation"]
     worker = os.environ.get("PYTEST_XDIST_WORKER")  # "gw0", "gw1", ...; unset without xdist
-    base = tmp_path_factory.getbasetemp()  # under xdist, one folder per worker in the run's
+    base = tmp_path_factory.getbasetemp()  # under xdist, this worker's folder inside the run's
     root = (base.parent if worker else base) / "validation"
     root.mkdir(exist_ok=True)
     start = int(worker[2:]) % len(spec["sequences"]) if worker else 0  # each worker starts on another sequence
@@ -125,7 +125,8 @@ def reproduces_validation(validation_root):
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
     committed = json.loads((ROOT / "checkpoints" / "validation.json").read_text())
-    assert committed["checkpoints"] == script.CHECKPOINTS and list(committed["results"]) == list(script.NAMES)
+    assert committed["validation"] == script.VALIDATION and committed["checkpoints"] == script.CHECKPOINTS
+    assert list(committed["results"]) == list(script.NAMES)  # every row, in the tables' order
 
     def check(pretrained: bool) -> None:
         models = [name for name in script.CHECKPOINTS if ("lite0" in name) == pretrained]
