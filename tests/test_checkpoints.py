@@ -23,10 +23,11 @@ def test_committed_checkpoints_load_with_weights_only():
         model = checkpoint.model_from_checkpoint(state)
         assert not model.training and state["kind"] == checkpoint.kind_of(model.config), name
         # the file holds the model its name says: voxformer_s_* a VoxFormer-S, voxformer_t_* a VoxFormer-T
-        assert state["kind"] == {"stage1": "occupancy", "lmscnet": "lmscnet"}.get(name, name[:11].replace("_", "-")), name
-    assert {"stage1", "lmscnet", "voxformer_s", "voxformer_t_small", "voxformer_s_lite0_finetune"} <= set(COMMITTED["checkpoints"])
+        expected = {"stage1": "occupancy", "lmscnet": "lmscnet"}.get(name, name[:11].replace("_", "-"))
+        assert state["kind"] == expected, name
+    assert {"stage1", "lmscnet", "voxformer_s", "voxformer_t_small",
+            "voxformer_s_lite0_finetune"} <= set(COMMITTED["checkpoints"])
 
 
 def test_validation_numbers_reproduce_from_scratch(reproduces_validation):
-    torch.set_num_threads(1)
     reproduces_validation(pretrained=False)

@@ -3,11 +3,9 @@ validation numbers (checkpoints/validation.json); test_checkpoints.py scores the
 another test worker at the same time."""
 
 import pytest
-import torch
 
 pytestmark = pytest.mark.repeatability  # numbers made on another machine, reproduced up to rounding
 
 
 def test_validation_numbers_reproduce_pretrained(reproduces_validation):
-    torch.set_num_threads(1)
     reproduces_validation(pretrained=True)
