@@ -195,7 +195,21 @@ def type_solution(page, marker: str, solution: str, timeout_s: float) -> str:
                 raise
     else:
         raise AssertionError(f"three tries could not type into the cell of {marker!r}: it did not keep the focus")
-    page.keyboard.press("Shift+Enter")
+    prompt = cell.locator(".jp-InputPrompt")
+    for _ in range(3):
+        # The focus may move on after the typing too (the notebook activates its last cell): Shift+Enter
+        # must reach this cell's editor, and the cell must start (its prompt [*] or a new number).
+        if not cell.locator(".cm-editor.cm-focused").count():
+            editor.click()
+            cell.locator(".cm-editor.cm-focused").wait_for(timeout=10_000)
+        page.keyboard.press("Shift+Enter")
+        deadline = time.monotonic() + 30
+        while prompt.text_content() == before and time.monotonic() < deadline:
+            time.sleep(1)
+        if prompt.text_content() != before:
+            break
+    else:
+        raise AssertionError(f"three presses of Shift+Enter did not run the cell of {marker!r}")
     wait_ran(page, timeout_s, cell, before)
     return "\n".join(cell.locator(".jp-OutputArea-output").all_text_contents())
 
