@@ -13,7 +13,7 @@ semantics; on the benchmark grid and pooled to 1:2), stage 1's M_out (completion
 query grid), LMSCNet* (the stage-1 network with a 20-class head on M_in), VoxFormer-S tiny
 (0.8 m queries), VoxFormer-S small (the paper's 0.4 m queries), VoxFormer-T small and
 VoxFormer-S lite0 (ImageNet-pretrained EfficientNet-Lite0 features) and lite0_finetune (its last
-stage fine-tuned); every score on the benchmark grid 256 x 256 x 32 except the two at 1:2.
+stage fine-tuned), and VoxFormer-T lite0_finetune; every score on the benchmark grid 256 x 256 x 32 except the two at 1:2.
 """
 
 from __future__ import annotations
@@ -50,6 +50,10 @@ MODELS = {
                                    "VoxFormer-S lite0_finetune (seed 0)"),
     "voxformer_s_lite0_finetune_seed1": ("checkpoints/voxformer_s_lite0_finetune_seed1/model.pt",
                                          "VoxFormer-S lite0_finetune, seed 1", "VoxFormer-S lite0_finetune (seed 1)"),
+    "voxformer_t_lite0_finetune": ("checkpoints/voxformer_t_lite0_finetune/model.pt",
+                                   "VoxFormer-T lite0_finetune (5 images), seed 0", "VoxFormer-T lite0_finetune (seed 0)"),
+    "voxformer_t_lite0_finetune_seed1": ("checkpoints/voxformer_t_lite0_finetune_seed1/model.pt",
+                                         "VoxFormer-T lite0_finetune, seed 1", "VoxFormer-T lite0_finetune (seed 1)"),
 }
 CHECKPOINTS = {"stage1": "checkpoints/stage1_tiny/model.pt", **{name: m[0] for name, m in MODELS.items()}}
 VOXFORMERS = tuple(name for name in MODELS if name.startswith("voxformer"))  # scored with stage 1's M_out
