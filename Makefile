@@ -72,7 +72,10 @@ lab-master: $(STAMP)
 student: $(STAMP)
 	$(BIN)/python scripts/make_student.py --src notebooks --out student
 
-PYTEST := $(BIN)/python -m pytest -n 2 --dist loadfile -rs
+# One file per worker at a time, in collection order (--no-loadscope-reorder): xdist would otherwise run the files with
+# the most tests first, so the two checkpoint reproductions (one test each, several minutes) would start last and
+# end the run alone; in alphabetical order they start early and the other files fill the other worker around them.
+PYTEST := $(BIN)/python -m pytest -n 2 --dist loadfile --no-loadscope-reorder -rs
 
 test: $(STAMP)
 	$(PYTEST) -m "not browser" tests notebooks --nbval --nbval-sanitize-with notebooks/sanitize.cfg
