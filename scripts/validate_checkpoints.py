@@ -13,7 +13,8 @@ semantics; on the benchmark grid and pooled to 1:2), stage 1's M_out (completion
 query grid), LMSCNet* (the stage-1 network with a 20-class head on M_in), VoxFormer-S tiny
 (0.8 m queries), VoxFormer-S small (the paper's 0.4 m queries), VoxFormer-T small and
 VoxFormer-S lite0 (ImageNet-pretrained EfficientNet-Lite0 features) and lite0_finetune (its last
-stage fine-tuned), and VoxFormer-T lite0_finetune; every score on the benchmark grid 256 x 256 x 32 except the two at 1:2.
+stage fine-tuned), and VoxFormer-T lite0_finetune; every score on the benchmark grid 256 x 256 x 32
+except the two at 1:2.
 """
 
 from __future__ import annotations

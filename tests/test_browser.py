@@ -140,6 +140,21 @@ def open_notebook(page, url: str, timeout_s: float) -> None:
     page.locator(".jp-Cell").first.click()  # the notebook has the focus: its commands apply
 
 
+def until_started(act, started, start_s: float, failure: str, on_miss=None) -> None:
+    """Call `act` until `started()` holds within `start_s` of it, three times at most (calling
+    `on_miss` after each miss); then AssertionError(failure)."""
+    for _ in range(3):
+        act()
+        deadline = time.monotonic() + start_s
+        while not started() and time.monotonic() < deadline:
+            time.sleep(1)
+        if started():
+            return
+        if on_miss is not None:
+            on_miss()
+    raise AssertionError(failure)
+
+
 def run_all_cells(page, timeout_s: float, start_s: float = 30.0) -> None:
     """Run > Run All Cells, then wait until every cell ran. A cell must start (its prompt [*]
     or a number) within `start_s`; otherwise the click is tried again, twice at most, then it fails."""
@@ -148,17 +163,12 @@ def run_all_cells(page, timeout_s: float, start_s: float = 30.0) -> None:
     def started() -> bool:
         return any(re.search(r"\[(\*|\d+)\]", t) for t in prompts.all_text_contents())
 
-    for _ in range(3):
+    def run_all() -> None:
         page.locator(".lm-MenuBar-itemLabel", has_text="Run").first.click()
         page.locator('li[data-command="runmenu:run-all"]').click()
-        deadline = time.monotonic() + start_s
-        while not started() and time.monotonic() < deadline:
-            time.sleep(1)
-        if started():
-            break
-        page.keyboard.press("Escape")  # a dialog the kernel's state may have opened
-    else:
-        raise AssertionError(f"three clicks of Run All started no cell within {start_s} s each")
+
+    until_started(run_all, started, start_s, f"three clicks of Run All started no cell within {start_s} s each",
+                  on_miss=lambda: page.keyboard.press("Escape"))  # a dialog the kernel's state may have opened
     wait_ran(page, timeout_s)
 
 
@@ -195,21 +205,17 @@ def type_solution(page, marker: str, solution: str, timeout_s: float) -> str:
                 raise
     else:
         raise AssertionError(f"three tries could not type into the cell of {marker!r}: it did not keep the focus")
-    prompt = cell.locator(".jp-InputPrompt")
-    for _ in range(3):
+    def run_cell() -> None:
         # The focus may move on after the typing too (the notebook activates its last cell): Shift+Enter
         # must reach this cell's editor, and the cell must start (its prompt [*] or a new number).
         if not cell.locator(".cm-editor.cm-focused").count():
             editor.click()
             cell.locator(".cm-editor.cm-focused").wait_for(timeout=10_000)
         page.keyboard.press("Shift+Enter")
-        deadline = time.monotonic() + 30
-        while prompt.text_content() == before and time.monotonic() < deadline:
-            time.sleep(1)
-        if prompt.text_content() != before:
-            break
-    else:
-        raise AssertionError(f"three presses of Shift+Enter did not run the cell of {marker!r}")
+
+    prompt = cell.locator(".jp-InputPrompt")
+    until_started(run_cell, lambda: prompt.text_content() != before, 30,
+                  f"three presses of Shift+Enter did not run the cell of {marker!r}")
     wait_ran(page, timeout_s, cell, before)
     return "\n".join(cell.locator(".jp-OutputArea-output").all_text_contents())
 
